@@ -1,0 +1,25 @@
+"""The exception hierarchy: library code raises these, only the CLI turns them into messages."""
+
+
+class AeromapError(Exception):
+    """Root of every error aeromap raises on purpose."""
+
+
+class InputError(AeromapError, ValueError):
+    """A file, folder or argument given by the user is missing, unreadable or inconsistent."""
+
+
+class PhotoError(InputError):
+    """One photo cannot be used; the message names the file and the reason."""
+
+
+class GeoError(AeromapError):
+    """A coordinate reference system or georeference is missing, wrong or incompatible."""
+
+
+class ReconstructionError(AeromapError):
+    """Poses or terrain could not be estimated from the photos."""
+
+
+class AeromapWarning(UserWarning):
+    """Something is off but the work goes on (a photo skipped, a fallback used)."""

@@ -1,0 +1,176 @@
+"""Raster I/O shared by every stage: a north-up grid, float height rasters, windowed COG writing.
+
+All writes go to a temporary name first and are renamed when complete (atomic artefacts).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from rasterio.crs import CRS
+from rasterio.enums import Resampling
+from rasterio.shutil import copy as rio_copy
+from rasterio.transform import Affine
+from rasterio.warp import reproject
+from rasterio.windows import Window
+
+from aeromap.errors import GeoError, InputError
+
+NODATA_HEIGHT = -9999.0
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A north-up raster grid: ``(left, top)`` outer corner, square ``res`` metres, ``shape`` (rows, cols)."""
+
+    crs: CRS
+    left: float
+    top: float
+    res: float
+    shape: tuple[int, int]
+
+    @classmethod
+    def covering(cls, crs, bounds: tuple[float, float, float, float], res: float) -> "Grid":
+        """The grid of pixel size ``res`` snapped to multiples of ``res`` covering ``(w, s, e, n)``."""
+        w, s, e, n = bounds
+        left, top = np.floor(w / res) * res, np.ceil(n / res) * res
+        cols = int(np.ceil((e - left) / res))
+        rows = int(np.ceil((top - s) / res))
+        return cls(CRS.from_user_input(crs), float(left), float(top), float(res), (rows, cols))
+
+    @property
+    def transform(self) -> Affine:
+        return Affine(self.res, 0.0, self.left, 0.0, -self.res, self.top)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        rows, cols = self.shape
+        return (self.left, self.top - rows * self.res, self.left + cols * self.res, self.top)
+
+    def window_grid(self, window: Window) -> "Grid":
+        """The sub-grid covered by ``window``."""
+        return Grid(
+            self.crs, self.left + window.col_off * self.res, self.top - window.row_off * self.res,
+            self.res, (int(window.height), int(window.width)),
+        )
+
+    def windows(self, size: int = 1024) -> Iterator[Window]:
+        """Row-major blocks of at most ``size`` × ``size`` pixels."""
+        rows, cols = self.shape
+        for r in range(0, rows, size):
+            for c in range(0, cols, size):
+                yield Window(c, r, min(size, cols - c), min(size, rows - r))
+
+    def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """World E (cols,) and N (rows,) of the pixel centres."""
+        rows, cols = self.shape
+        e = self.left + (np.arange(cols) + 0.5) * self.res
+        n = self.top - (np.arange(rows) + 0.5) * self.res
+        return e, n
+
+
+def temporary_path(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_heights(path, heights: np.ndarray, grid: Grid) -> None:
+    """Write a (rows, cols) float height raster (NaN → nodata) as a tiled, compressed GeoTIFF."""
+    data = np.where(np.isfinite(heights), heights, NODATA_HEIGHT).astype(np.float32)
+    with atomic_path(path) as tmp:
+        with rasterio.open(
+            tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=1,
+            dtype="float32", crs=grid.crs, transform=grid.transform, nodata=NODATA_HEIGHT,
+            tiled=True, blockxsize=256, blockysize=256, compress="deflate", predictor=3,
+        ) as dst:
+            dst.write(data, 1)
+
+
+def write_rgb(path, rgb: np.ndarray, grid: Grid) -> None:
+    """Write a (rows, cols, 3) uint8 image as a tiled GeoTIFF."""
+    with atomic_path(path) as tmp:
+        with rasterio.open(
+            tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=3,
+            dtype="uint8", crs=grid.crs, transform=grid.transform, photometric="RGB",
+            tiled=True, blockxsize=256, blockysize=256, compress="deflate",
+        ) as dst:
+            dst.write(np.moveaxis(rgb, 2, 0))
+
+
+def read_heights(path, grid: Grid) -> np.ndarray:
+    """A height raster (any CRS, resolution) resampled bilinearly onto ``grid``; NaN where unknown."""
+    out = np.full(grid.shape, np.nan, dtype=np.float32)
+    try:
+        with rasterio.open(path) as src:
+            if src.crs is None:
+                raise GeoError(f"{path}: the raster has no CRS")
+            reproject(
+                rasterio.band(src, 1), out, dst_transform=grid.transform, dst_crs=grid.crs,
+                dst_nodata=np.nan, resampling=Resampling.bilinear,
+            )
+    except rasterio.errors.RasterioIOError as exc:
+        raise InputError(f"{path}: cannot read raster ({exc})") from exc
+    return out
+
+
+class CogWriter:
+    """Write an RGBA uint8 mosaic window by window, then publish it as a Cloud-Optimised GeoTIFF.
+
+    Only one window is in memory at a time; the COG driver builds the overviews from the file.
+    """
+
+    def __init__(self, path, grid: Grid, bands: int = 4):
+        self.path = Path(path)
+        self.grid = grid
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = temporary_path(self.path.with_name(self.path.stem + "_blocks.tif"))
+        self._dst = rasterio.open(
+            self._tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0],
+            count=bands, dtype="uint8", crs=grid.crs, transform=grid.transform, tiled=True,
+            blockxsize=512, blockysize=512, compress="deflate", BIGTIFF="IF_SAFER",
+            photometric="RGB", alpha="YES" if bands == 4 else "NO",
+        )
+
+    def write(self, window: Window, rgba: np.ndarray) -> None:
+        """``rgba``: (bands, rows, cols) uint8 for ``window``."""
+        self._dst.write(rgba, window=window)
+
+    def close(self) -> None:
+        """Finish the COG (DEFLATE, 512 px blocks, overviews) and remove the block file."""
+        self._dst.close()
+        try:
+            with atomic_path(self.path) as tmp:
+                rio_copy(
+                    self._tmp, tmp, driver="COG", COMPRESS="DEFLATE", PREDICTOR="2",
+                    BLOCKSIZE="512", OVERVIEWS="AUTO", RESAMPLING="AVERAGE", BIGTIFF="IF_SAFER",
+                )
+        finally:
+            self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "CogWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._dst.close()
+            self._tmp.unlink(missing_ok=True)

@@ -1,0 +1,450 @@
+"""Synthetic surveys with exact ground truth: the embedded demo and the tests' oracle.
+
+A scene is a procedural texture (fields, roads, roofs, trees: the true orthophoto) over a DSM of
+smooth terrain plus buildings and trees. A lawnmower flight of photos is ray-cast into the height
+field with lens distortion, exposure, vignetting and noise; the photos carry EXIF GPS and DJI XMP
+tags with realistic noise. Everything is deterministic for a seed.
+
+Written to ``OUT``: ``images/SIM_0001.JPG …`` and ``truth/{poses.json, dsm.tif, dtm.tif, ortho.tif,
+tags.json}`` (``tags.json``: the noise-free and the tagged attitude per photo).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import datetime, timedelta
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numba import njit, prange
+from PIL import Image
+
+from aeromap.camera import Camera, Pose, save_cameras
+from aeromap.geodesy import grid_convergence, lla_to_world, utm_crs, world_to_lla, ypr_to_R_wc
+from aeromap.rasters import Grid, write_heights, write_rgb
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SurveySpec:
+    """What to simulate. Distances in metres, angles in degrees, image sizes in pixels."""
+
+    seed: int = 0
+    lat: float = 47.0                  # scene centre (east of the UTM central meridian: γ ≈ −0.66°)
+    lon: float = 9.9
+    ground: float = 420.0              # mean terrain height, as GPS altitudes report it
+    relief: float = 3.0                # amplitude of the smooth terrain
+    altitude: float = 60.0             # flight height above the take-off point
+    lines: int = 3                     # flight lines (south → north, north → south, …)
+    photos_per_line: int = 10
+    front_overlap: float = 0.75
+    side_overlap: float = 0.6
+    image_width: int = 1600
+    image_height: int = 1200
+    focal_35mm: int = 27               # 35 mm equivalent focal length → fx = 27 / 36 × width
+    k1: float = -0.02                  # true lens distortion (not in the tags)
+    k2: float = 0.005
+    p1: float = 0.0003
+    p2: float = -0.0002
+    buildings: int = 14
+    building_height: tuple[float, float] = (4.0, 10.0)
+    trees: int = 60
+    texture_res: float = 0.04          # true orthophoto resolution
+    dsm_res: float = 0.25
+    gps_sigma: float = 1.5             # tag noise: horizontal and vertical GPS error
+    baro_sigma: float = 0.3            # tag noise: relative (barometric) altitude
+    angle_sigma: float = 1.5           # tag noise: gimbal yaw, pitch, roll
+    noise_dn: float = 2.0              # image noise, digital numbers
+    margin: float = 12.0               # scene beyond the footprints
+
+    @property
+    def camera(self) -> Camera:
+        """The true camera (with distortion)."""
+        w, h = self.image_width, self.image_height
+        f = self.focal_35mm / 36.0 * max(w, h)
+        return Camera(w, h, f, f, (w - 1) / 2, (h - 1) / 2, self.k1, self.k2, self.p1, self.p2)
+
+    @property
+    def footprint(self) -> tuple[float, float]:
+        """Ground footprint (across track = image width, along track = image height) at altitude."""
+        cam = self.camera
+        return self.altitude * cam.width / cam.fx, self.altitude * cam.height / cam.fy
+
+    @property
+    def gsd(self) -> float:
+        return self.altitude / self.camera.fx
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Truth rasters: ``texture`` (rows, cols, 3) uint8 on ``texture_grid``; heights on ``dsm_grid``."""
+
+    texture: np.ndarray
+    texture_grid: Grid
+    dsm: np.ndarray
+    dtm: np.ndarray
+    dsm_grid: Grid
+
+
+# ----------------------------------------------------------------------------------- scene
+
+
+def _smooth_noise(shape: tuple[int, int], cell: float, rng: np.random.Generator) -> np.ndarray:
+    """Value noise in [−1, 1] varying over ``cell`` pixels, (rows, cols) float32."""
+    small = (max(2, int(shape[0] / cell) + 2), max(2, int(shape[1] / cell) + 2))
+    coarse = rng.uniform(-1, 1, small).astype(np.float32)
+    return cv2.resize(coarse, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+
+
+def _terrain(e: np.ndarray, n: np.ndarray, spec: SurveySpec, rng: np.random.Generator) -> np.ndarray:
+    """Smooth terrain heights at world ``e`` (cols,) × ``n`` (rows,): Gaussian hills plus a tilt."""
+    ee, nn = np.meshgrid(e - e.mean(), n - n.mean())
+    z = spec.ground + 0.004 * ee * rng.uniform(-1, 1) + 0.004 * nn * rng.uniform(-1, 1)
+    for _ in range(6):
+        ce, cn = rng.uniform(ee.min(), ee.max()), rng.uniform(nn.min(), nn.max())
+        width = rng.uniform(30, 90)
+        z = z + spec.relief * rng.uniform(-1, 1) * np.exp(-((ee - ce) ** 2 + (nn - cn) ** 2) / (2 * width**2))
+    return z.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class _Box:
+    e: float
+    n: float
+    half_l: float
+    half_w: float
+    angle: float
+    height: float
+    roof: tuple[int, int, int]
+
+    def local(self, ee: np.ndarray, nn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c, s = np.cos(self.angle), np.sin(self.angle)
+        de, dn = ee - self.e, nn - self.n
+        return de * c + dn * s, -de * s + dn * c
+
+    def inside(self, ee: np.ndarray, nn: np.ndarray) -> np.ndarray:
+        u, v = self.local(ee, nn)
+        return (np.abs(u) <= self.half_l) & (np.abs(v) <= self.half_w)
+
+
+def _place_buildings(spec: SurveySpec, bounds, roads, rng) -> list[_Box]:
+    w, s, e, n = bounds
+    roofs = [(150, 60, 50), (120, 120, 125), (90, 70, 60), (170, 90, 70), (70, 80, 95)]
+    boxes: list[_Box] = []
+    for _ in range(spec.buildings * 20):
+        if len(boxes) == spec.buildings:
+            break
+        half_l, half_w = rng.uniform(5, 11), rng.uniform(4, 7)
+        ce, cn = rng.uniform(w + 15, e - 15), rng.uniform(s + 15, n - 15)
+        radius = np.hypot(half_l, half_w)
+        if any(np.hypot(ce - b.e, cn - b.n) < radius + np.hypot(b.half_l, b.half_w) + 3 for b in boxes):
+            continue
+        if any(_line_distance(ce, cn, road) < radius + road[3] / 2 + 2 for road in roads):
+            continue
+        boxes.append(_Box(ce, cn, half_l, half_w, rng.uniform(0, np.pi), rng.uniform(*spec.building_height),
+                          roofs[rng.integers(len(roofs))]))
+    return boxes
+
+
+def _line_distance(e, n, road) -> np.ndarray:
+    """Distance from points to a road's centre line ``(e0, n0, angle, width)``."""
+    e0, n0, angle, _ = road
+    return np.abs(-(e - e0) * np.sin(angle) + (n - n0) * np.cos(angle))
+
+
+def make_scene(spec: SurveySpec, bounds: tuple[float, float, float, float], crs) -> Scene:
+    """Build the truth texture and heights over ``bounds`` (w, s, e, n) in ``crs``."""
+    rng = np.random.default_rng(spec.seed)
+    tex_grid = Grid.covering(crs, bounds, spec.texture_res)
+    dsm_grid = Grid.covering(crs, tex_grid.bounds, spec.dsm_res)
+    te, tn = tex_grid.centres()
+    de, dn = dsm_grid.centres()
+    dtm = _terrain(de, dn, spec, rng)
+    w, s, e, n = tex_grid.bounds
+    roads = [
+        (rng.uniform(w + 30, e - 30), (s + n) / 2, np.pi / 2 + rng.uniform(-0.3, 0.3), rng.uniform(5, 7)),
+        ((w + e) / 2, rng.uniform(s + 30, n - 30), rng.uniform(-0.3, 0.3), rng.uniform(5, 7)),
+    ]
+    boxes = _place_buildings(spec, tex_grid.bounds, roads, rng)
+    trees = [(rng.uniform(w, e), rng.uniform(s, n), rng.uniform(1.5, 3.5), rng.uniform(3, 8))
+             for _ in range(spec.trees)]
+    texture = _texture(tex_grid, te, tn, roads, boxes, trees, rng)
+    dsm = dtm.copy()
+    dee, dnn = np.meshgrid(de, dn)
+    for box in boxes:
+        inside = box.inside(dee, dnn)
+        dsm[inside] = np.max(dtm[inside]) + box.height if inside.any() else 0
+    for te_, tn_, radius, height in trees:
+        d2 = ((dee - te_) ** 2 + (dnn - tn_) ** 2) / radius**2
+        crown = np.where(d2 < 1, dtm + height * np.sqrt(np.clip(1 - d2, 0, 1)), -np.inf)
+        dsm = np.maximum(dsm, crown.astype(np.float32))
+    return Scene(texture, tex_grid, dsm, dtm, dsm_grid)
+
+
+def _around(grid: Grid, e: float, n: float, radius: float) -> tuple[slice, slice]:
+    """Row and column slices of ``grid`` covering a disc of ``radius`` around ``(e, n)``."""
+    r0 = max(int((grid.top - n - radius) / grid.res), 0)
+    c0 = max(int((e - radius - grid.left) / grid.res), 0)
+    r1 = int((grid.top - n + radius) / grid.res) + 2
+    c1 = int((e + radius - grid.left) / grid.res) + 2
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _texture(grid: Grid, e, n, roads, boxes, trees, rng) -> np.ndarray:
+    """The true orthophoto, (rows, cols, 3) uint8."""
+    rows, cols = grid.shape
+    ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32))
+    # fields: Voronoi cells (found on a coarse grid), each with a colour and crop rows
+    step = 8
+    seeds = np.column_stack([rng.uniform(e.min(), e.max(), 40), rng.uniform(n.min(), n.max(), 40)])
+    ce, cn = ee[::step, ::step], nn[::step, ::step]
+    d2 = (ce[..., None] - seeds[:, 0]) ** 2 + (cn[..., None] - seeds[:, 1]) ** 2
+    label = cv2.resize(np.argmin(d2, axis=-1).astype(np.uint8), (cols, rows), interpolation=cv2.INTER_NEAREST)
+    palette = np.array([(95, 130, 60), (140, 150, 70), (180, 160, 90), (120, 100, 70), (80, 115, 55),
+                        (160, 140, 100), (105, 140, 85)], np.float32)
+    colour = palette[rng.integers(len(palette), size=40)][label]
+    angle = rng.uniform(0, np.pi, 40)[label]
+    period = rng.uniform(0.8, 3.0, 40)[label]
+    rows_pattern = np.sin(2 * np.pi * (ee * np.cos(angle) + nn * np.sin(angle)) / period)
+    img = colour * (1 + 0.12 * rows_pattern[..., None])
+    for cell, amp in [(2, 0.10), (12, 0.10), (60, 0.12), (400, 0.15)]:
+        img *= 1 + amp * _smooth_noise((rows, cols), cell, rng)[..., None]
+    for road in roads:
+        dist = _line_distance(ee, nn, road)
+        along = (ee - road[0]) * np.cos(road[2]) + (nn - road[1]) * np.sin(road[2])
+        asphalt = 75 + 10 * _smooth_noise((rows, cols), 3, rng)
+        img[dist < road[3] / 2] = asphalt[dist < road[3] / 2, None]
+        dash = (dist < 0.08) & ((along % 6.0) < 3.0)
+        img[dash] = 230
+    for box in boxes:
+        win = _around(grid, box.e, box.n, np.hypot(box.half_l, box.half_w))
+        u, v = box.local(ee[win], nn[win])
+        inside = (np.abs(u) <= box.half_l) & (np.abs(v) <= box.half_w)
+        shade = np.where(v > 0, 1.1, 0.85) * (1 + 0.05 * np.sin(2 * np.pi * u / 0.4))
+        roof = np.array(box.roof, np.float32) * shade[..., None]
+        edge = (box.half_l - np.abs(u) < 0.25) | (box.half_w - np.abs(v) < 0.25)
+        roof[edge] *= 0.6
+        img[win][inside] = roof[inside]
+    for te_, tn_, radius, _ in trees:
+        win = _around(grid, te_, tn_, radius)
+        d = np.hypot(ee[win] - te_, nn[win] - tn_) / radius
+        crown = d < 1
+        leaf = 0.55 + 0.35 * np.sqrt(np.clip(1 - d, 0, 1)) + 0.15 * rng.uniform(-1, 1, d.shape)
+        img[win][crown] = np.array([40, 85, 35], np.float32) * leaf[crown, None]
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------- flight
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One simulated photo: its true pose and attitude, and the noisy values its tags carry."""
+
+    name: str
+    time: datetime
+    pose: Pose
+    attitude: tuple[float, float, float]          # true gimbal yaw, pitch, roll (yaw from true north)
+    tag_lat: float
+    tag_lon: float
+    tag_alt: float
+    tag_relative_alt: float
+    tag_attitude: tuple[float, float, float]
+
+
+def plan_shots(spec: SurveySpec, crs, centre_en: np.ndarray, takeoff_z: float, rng) -> list[Shot]:
+    """A lawnmower flight centred on ``centre_en``: lines south → north, then back, east-ward."""
+    across, along = spec.footprint
+    line_spacing = across * (1 - spec.side_overlap)
+    photo_spacing = along * (1 - spec.front_overlap)
+    start = datetime(2026, 6, 1, 10, 0, 0)
+    shots = []
+    for line in range(spec.lines):
+        e = centre_en[0] + (line - (spec.lines - 1) / 2) * line_spacing
+        offsets = (np.arange(spec.photos_per_line) - (spec.photos_per_line - 1) / 2) * photo_spacing
+        heading = 0.0 if line % 2 == 0 else 180.0
+        if line % 2:
+            offsets = offsets[::-1]
+        for off in offsets:
+            index = len(shots)
+            true_c = np.array([e, centre_en[1] + off, takeoff_z + spec.altitude]) + rng.normal(0, [0.5, 0.5, 0.3])
+            lat, lon, _ = world_to_lla(crs, true_c[:, None])
+            gamma = grid_convergence(crs, float(lat[0]), float(lon[0]))
+            attitude = (heading + rng.normal(0, 2.0), -90.0 + rng.normal(0, 1.0), rng.normal(0, 1.0))
+            pose = Pose(true_c, ypr_to_R_wc(*attitude, convergence=gamma))
+            tag_c = true_c + rng.normal(0, spec.gps_sigma, 3)
+            tag_lat, tag_lon, _ = world_to_lla(crs, tag_c[:, None])
+            tag_att = tuple(float(a + rng.normal(0, spec.angle_sigma)) for a in attitude)
+            shots.append(Shot(
+                f"SIM_{index + 1:04d}.JPG", start + timedelta(seconds=3 * index), pose,
+                tuple(float(a) for a in attitude), float(tag_lat[0]), float(tag_lon[0]), float(tag_c[2]),
+                float(true_c[2] - takeoff_z + rng.normal(0, spec.baro_sigma)), tag_att,
+            ))
+    return shots
+
+
+# -------------------------------------------------------------------------------- rendering
+
+
+@njit(cache=True, inline="always")
+def _bilinear(grid: np.ndarray, fr: float, fc: float) -> float:
+    rows, cols = grid.shape
+    fr = min(max(fr, 0.0), rows - 1.001)
+    fc = min(max(fc, 0.0), cols - 1.001)
+    r, c = int(fr), int(fc)
+    a, b = fr - r, fc - c
+    return ((1 - a) * ((1 - b) * grid[r, c] + b * grid[r, c + 1])
+            + a * ((1 - b) * grid[r + 1, c] + b * grid[r + 1, c + 1]))
+
+
+@njit(parallel=True, cache=True)
+def _ray_cast(dirs_c, R, C, dsm, dsm_geo, zmax, texture, tex_geo, out):
+    """Intersect each pixel's ray with the DSM and sample the texture there.
+
+    ``dirs_c`` (3, P) camera-frame rays; ``*_geo`` = (left, top, res); ``out`` (P, 3) float32.
+    """
+    n = dirs_c.shape[1]
+    left, top, res = dsm_geo
+    for i in prange(n):
+        d0 = R[0, 0] * dirs_c[0, i] + R[0, 1] * dirs_c[1, i] + R[0, 2] * dirs_c[2, i]
+        d1 = R[1, 0] * dirs_c[0, i] + R[1, 1] * dirs_c[1, i] + R[1, 2] * dirs_c[2, i]
+        d2 = R[2, 0] * dirs_c[0, i] + R[2, 1] * dirs_c[1, i] + R[2, 2] * dirs_c[2, i]
+        if d2 >= -1e-6:
+            out[i, :] = 0.0
+            continue
+        t = max((C[2] - zmax) / -d2, 0.0)
+        step = min(res / max(np.hypot(d0, d1), 1e-9), 1.0 / -d2)
+        t_prev = t
+        for _ in range(100000):
+            z = C[2] + t * d2
+            h = _bilinear(dsm, (top - (C[1] + t * d1)) / res - 0.5, (C[0] + t * d0 - left) / res - 0.5)
+            if z <= h:
+                break
+            t_prev = t
+            t += step
+        lo, hi = t_prev, t
+        for _ in range(14):
+            mid = 0.5 * (lo + hi)
+            z = C[2] + mid * d2
+            h = _bilinear(dsm, (top - (C[1] + mid * d1)) / res - 0.5, (C[0] + mid * d0 - left) / res - 0.5)
+            if z <= h:
+                hi = mid
+            else:
+                lo = mid
+        e, nn = C[0] + hi * d0, C[1] + hi * d1
+        fr = (tex_geo[1] - nn) / tex_geo[2] - 0.5
+        fc = (e - tex_geo[0]) / tex_geo[2] - 0.5
+        for b in range(3):
+            out[i, b] = _bilinear(texture[:, :, b], fr, fc)
+
+
+def render(scene: Scene, camera: Camera, pose: Pose, gain: float, vignette: float,
+           noise_dn: float, rng, dirs_c: np.ndarray | None = None) -> np.ndarray:
+    """Ray-cast one photo, (height, width, 3) uint8, with exposure ``gain``, vignetting and noise."""
+    if dirs_c is None:
+        dirs_c = pixel_rays(camera)
+    out = np.empty((dirs_c.shape[1], 3), np.float32)
+    geo = lambda g: np.array([g.left, g.top, g.res])  # noqa: E731
+    _ray_cast(dirs_c, pose.R_wc, pose.C, scene.dsm, geo(scene.dsm_grid), float(scene.dsm.max()) + 0.5,
+              scene.texture, geo(scene.texture_grid), out)
+    img = out.reshape(camera.height, camera.width, 3)
+    jj, ii = np.meshgrid(np.linspace(-1, 1, camera.width), np.linspace(-1, 1, camera.height))
+    falloff = 1 - vignette * (jj**2 + ii**2) / 2
+    img = img * (gain * falloff)[..., None]
+    img = cv2.GaussianBlur(img, (0, 0), 0.6)
+    img += rng.normal(0, noise_dn, img.shape).astype(np.float32)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def pixel_rays(camera: Camera) -> np.ndarray:
+    """Camera-frame unit rays through every pixel centre, (3, height × width), row-major."""
+    jj, ii = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
+    return np.ascontiguousarray(camera.rays(np.vstack([jj.ravel(), ii.ravel()])))
+
+
+# ---------------------------------------------------------------------------------- writing
+
+
+def _dms(value: float) -> tuple[float, float, float]:
+    value = abs(value)
+    d = int(value)
+    m = int((value - d) * 60)
+    return float(d), float(m), round((value - d - m / 60) * 3600, 6)
+
+
+def _xmp(shot: Shot) -> bytes:
+    y, p, r = shot.tag_attitude
+    return (
+        '<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+        '<rdf:Description rdf:about="" xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/"'
+        f' drone-dji:AbsoluteAltitude="{shot.tag_alt:+.3f}" drone-dji:RelativeAltitude="{shot.tag_relative_alt:+.3f}"'
+        f' drone-dji:GimbalRollDegree="{r:+.2f}" drone-dji:GimbalYawDegree="{y:+.2f}"'
+        f' drone-dji:GimbalPitchDegree="{p:+.2f}" drone-dji:FlightRollDegree="{r:+.2f}"'
+        f' drone-dji:FlightYawDegree="{y:+.2f}" drone-dji:FlightPitchDegree="{p + 90:+.2f}"/>'
+        "</rdf:RDF></x:xmpmeta>"
+    ).encode()
+
+
+def write_photo(path: Path, image: np.ndarray, shot: Shot, spec: SurveySpec) -> None:
+    """Save a JPEG with EXIF (make, model, time, focal lengths, GPS) and DJI XMP attitude tags."""
+    exif = Image.Exif()
+    exif[271], exif[272] = "aeromap", "SIMCAM"
+    exif[306] = shot.time.strftime("%Y:%m:%d %H:%M:%S")
+    sub = exif.get_ifd(0x8769)
+    sub[36867] = exif[306]
+    sub[37386] = 4.8
+    sub[41989] = spec.focal_35mm
+    gps = exif.get_ifd(0x8825)
+    gps[1], gps[2] = ("N" if shot.tag_lat >= 0 else "S"), _dms(shot.tag_lat)
+    gps[3], gps[4] = ("E" if shot.tag_lon >= 0 else "W"), _dms(shot.tag_lon)
+    gps[5], gps[6] = b"\x00", round(shot.tag_alt, 3)
+    Image.fromarray(image).save(path, "JPEG", quality=92, exif=exif, xmp=_xmp(shot))
+
+
+def simulate(out, spec: SurveySpec = SurveySpec(),
+             progress: Callable[[int, int], None] | None = None) -> dict:
+    """Render the survey into ``out`` (images/ and truth/); returns a summary dict."""
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "truth").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(spec.seed + 1)
+    crs = utm_crs(spec.lat, spec.lon)
+    centre = lla_to_world(crs, spec.lat, spec.lon, 0.0)[:2, 0]
+    across, along = spec.footprint
+    half_e = ((spec.lines - 1) * across * (1 - spec.side_overlap) + across) / 2 + spec.margin
+    half_n = ((spec.photos_per_line - 1) * along * (1 - spec.front_overlap) + along) / 2 + spec.margin
+    bounds = (centre[0] - half_e, centre[1] - half_n, centre[0] + half_e, centre[1] + half_n)
+    scene = make_scene(spec, bounds, crs)
+    takeoff_z = float(_sample_heights(scene, centre[0], bounds[1] + spec.margin))
+    shots = plan_shots(spec, crs, centre, takeoff_z, rng)
+    camera = spec.camera
+    dirs = pixel_rays(camera)
+    for i, shot in enumerate(shots):
+        image = render(scene, camera, shot.pose, rng.uniform(0.85, 1.15), rng.uniform(0.15, 0.35),
+                       spec.noise_dn, rng, dirs)
+        write_photo(out / "images" / shot.name, image, shot, spec)
+        if progress:
+            progress(i + 1, len(shots))
+    epsg = f"EPSG:{crs.to_epsg()}"
+    save_cameras(out / "truth" / "poses.json", epsg, [(s.name, camera, s.pose) for s in shots])
+    write_heights(out / "truth" / "dsm.tif", scene.dsm, scene.dsm_grid)
+    write_heights(out / "truth" / "dtm.tif", scene.dtm, scene.dsm_grid)
+    write_rgb(out / "truth" / "ortho.tif", scene.texture, scene.texture_grid)
+    summary = {"crs": epsg, "photos": len(shots), "gsd_m": spec.gsd, "bounds": list(bounds),
+               "takeoff_height": takeoff_z, "spec": asdict(spec)}
+    tags = [{"image": s.name, "attitude": s.attitude, "tag_attitude": s.tag_attitude} for s in shots]
+    (out / "truth" / "tags.json").write_text(json.dumps(tags, indent=1))
+    (out / "truth" / "survey.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _sample_heights(scene: Scene, e: float, n: float) -> float:
+    g = scene.dsm_grid
+    r = int((g.top - n) / g.res)
+    c = int((e - g.left) / g.res)
+    return float(scene.dtm[min(max(r, 0), g.shape[0] - 1), min(max(c, 0), g.shape[1] - 1)])
