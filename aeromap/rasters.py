@@ -131,6 +131,17 @@ def read_heights(path, grid: Grid) -> np.ndarray:
     return out
 
 
+def open_rgba(path, grid: Grid, compress: str | None = None, bands: int = 4):
+    """A tiled GeoTIFF on ``grid`` open for writing RGB(A) uint8 windows."""
+    options = {"compress": compress} if compress else {}
+    return rasterio.open(
+        path, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=bands,
+        dtype="uint8", crs=grid.crs, transform=grid.transform, tiled=True, blockxsize=512,
+        blockysize=512, BIGTIFF="IF_SAFER", photometric="RGB", alpha="YES" if bands == 4 else "NO",
+        **options,
+    )
+
+
 class CogWriter:
     """Write an RGBA uint8 mosaic window by window, then publish it as a Cloud-Optimised GeoTIFF.
 
@@ -142,12 +153,7 @@ class CogWriter:
         self.grid = grid
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temporary_path(self.path.with_name(self.path.stem + "_blocks.tif"))
-        self._dst = rasterio.open(
-            self._tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0],
-            count=bands, dtype="uint8", crs=grid.crs, transform=grid.transform, tiled=True,
-            blockxsize=512, blockysize=512, compress="deflate", BIGTIFF="IF_SAFER",
-            photometric="RGB", alpha="YES" if bands == 4 else "NO",
-        )
+        self._dst = open_rgba(self._tmp, grid, bands=bands)
 
     def write(self, window: Window, rgba: np.ndarray) -> None:
         """``rgba``: (bands, rows, cols) uint8 for ``window``."""
@@ -161,6 +167,7 @@ class CogWriter:
                 rio_copy(
                     self._tmp, tmp, driver="COG", COMPRESS="DEFLATE", PREDICTOR="2",
                     BLOCKSIZE="512", OVERVIEWS="AUTO", RESAMPLING="AVERAGE", BIGTIFF="IF_SAFER",
+                    NUM_THREADS="ALL_CPUS",
                 )
         finally:
             self._tmp.unlink(missing_ok=True)

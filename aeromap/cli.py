@@ -1,0 +1,188 @@
+"""The ``aeromap`` command line: thin commands, one library call each.
+
+Library errors (:class:`~aeromap.errors.AeromapError`) become one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from aeromap import __version__
+from aeromap.errors import AeromapError
+
+console = Console(stderr=True)
+
+
+def friendly_errors(command):
+    """Turn library errors into one clear line and a non-zero exit."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except AeromapError as exc:
+            raise click.ClickException(str(exc)) from exc
+        except KeyboardInterrupt:
+            raise click.ClickException("interrupted; finished stages are kept in the output folder")
+        except OSError as exc:
+            raise click.ClickException(f"{exc.filename or ''}: {exc.strerror or exc}") from exc
+
+    return wrapper
+
+
+class StageProgress:
+    """Rich progress bars, one per stage, with counts and ETA: a ``(stage, done, total)`` callback."""
+
+    def __init__(self, enabled: bool = True):
+        self.bars = Progress(TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(),
+                             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                             console=console, disable=not enabled)
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if stage not in self.tasks:
+            self.tasks[stage] = self.bars.add_task(stage, total=total)
+        self.bars.update(self.tasks[stage], completed=done, total=total)
+
+    def __enter__(self):
+        self.bars.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.bars.__exit__(*exc)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="aeromap")
+@click.option("-v", "--verbose", is_flag=True, help="Log each stage's details.")
+def main(verbose: bool) -> None:
+    """aeromap: aerial mapping and observation with drones."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s",
+                        handlers=[RichHandler(console=console, show_path=False)])
+
+
+@main.command()
+@click.argument("folder", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="JSON on stdout instead of a table.")
+@friendly_errors
+def photos(folder: Path, as_json: bool) -> None:
+    """List what the photos in FOLDER carry: size, time, camera, GPS, attitude, thermal.
+
+    \b
+    Example:  aeromap photos flight1/ --json > photos.json
+    """
+    from aeromap.photos import scan
+
+    result = scan(folder, require_gps=False)
+    if as_json:
+        click.echo(json.dumps({"photos": [p.to_dict() for p in result.photos],
+                               "rejected": [vars(r) for r in result.rejected]}, indent=1))
+        return
+    table = Table("image", "size", "time", "camera", "lat", "lon", "alt", "yaw/pitch/roll", "kind")
+    for p in result.photos:
+        att = p.gimbal or p.flight
+        table.add_row(
+            p.name, f"{p.width}x{p.height}", str(p.time or "-"), f"{p.make} {p.model}".strip(),
+            f"{p.lat:.7f}" if p.lat is not None else "-", f"{p.lon:.7f}" if p.lon is not None else "-",
+            f"{p.alt:.1f}" if p.alt is not None else "-",
+            f"{att.yaw:.1f}/{att.pitch:.1f}/{att.roll:.1f}" if att else "-",
+            "thermal" if p.thermal else "rgb",
+        )
+    Console(width=None if sys.stdout.isatty() else 200).print(table)
+    for r in result.rejected:
+        console.print(f"[yellow]skipped[/] {r.image}: {r.reason}")
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--seed", default=0, show_default=True, help="Random seed (same seed, same survey).")
+@click.option("--lines", default=3, show_default=True, help="Flight lines.")
+@click.option("--photos-per-line", default=10, show_default=True)
+@click.option("--altitude", default=60.0, show_default=True, help="Flight height above take-off, m.")
+@friendly_errors
+def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: float) -> None:
+    """Render a synthetic survey with exact truth into OUT (images/ and truth/).
+
+    \b
+    Example:  aeromap simulate sim/ --seed 3 && aeromap map sim/images -o sim/map
+    """
+    from aeromap.simulate import SurveySpec
+    from aeromap.simulate import simulate as run
+
+    spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude)
+    with StageProgress() as bars:
+        summary = run(out, spec, progress=lambda i, n: bars("render", i, n))
+    click.echo(f"{summary['photos']} photos in {out / 'images'}, truth in {out / 'truth'}")
+
+
+@main.command("map")
+@click.argument("photos_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@click.option("--mode", type=click.Choice(["quick", "fast"]), default="quick", show_default=True,
+              help="quick (= fast): poses from the photos' GPS/IMU tags over a DEM or a level plane.")
+@click.option("--resolution", type=float, help="Output pixel size in metres (default: the photos' GSD).")
+@click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
+@click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
+@click.option("--cameras", type=click.Path(path_type=Path), help="Poses and cameras from a cameras.json.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@friendly_errors
+def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, ground_height, cameras,
+                quiet: bool) -> None:
+    """Map the photos in PHOTOS_DIR into an orthophoto in OUT.
+
+    \b
+    Writes orthophoto.tif (COG, RGBA), dtm.tif, cameras.json and report.json.
+    Example:  aeromap map flight1/ -o flight1_map --resolution 0.05
+    """
+    from aeromap.pipeline import MapConfig, Mode, run_map
+
+    config = MapConfig(Mode(mode), resolution, dem, ground_height, cameras)
+    with StageProgress(not quiet) as bars:
+        report = run_map(photos_dir, out, config, bars)
+    _summarise(report, out)
+
+
+def _summarise(report: dict, out: Path) -> None:
+    rows, cols = report["size_px"]
+    click.echo(f"orthophoto: {out / 'orthophoto.tif'}  ({cols} x {rows} px at {report['resolution_m']:.3f} m, "
+               f"{report['crs']})")
+    click.echo(f"photos: {report['photos_used']} used of {report['photos_total']}")
+    for item in report["photos_rejected"]:
+        click.echo(f"  rejected {item['image']}: {item['reason']}")
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path), default="aeromap-demo")
+@click.option("--seed", default=0, show_default=True)
+@friendly_errors
+def demo(out: Path, seed: int) -> None:
+    """Simulate a survey, map it, and say how far the map lies from the truth.
+
+    \b
+    Example:  aeromap demo            (writes ./aeromap-demo)
+    """
+    from aeromap.pipeline import MapConfig, run_map
+    from aeromap.quality import measure_offsets
+    from aeromap.simulate import SurveySpec, simulate as render
+
+    with StageProgress() as bars:
+        render(out, SurveySpec(seed=seed), progress=lambda i, n: bars("render", i, n))
+        report = run_map(out / "images", out / "map", MapConfig(), bars)
+    _summarise(report, out / "map")
+    offsets = measure_offsets(out / "map" / "orthophoto.tif", out / "truth" / "ortho.tif")
+    click.echo(f"distance from the truth: RMSE {offsets.rmse_m:.2f} m over {len(offsets.shifts)} blocks "
+               f"(quick mode trusts GPS/IMU tags with ~1.5 m / 1.5 deg noise)")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""The stages of ``aeromap map``, each reading from and writing to the :class:`Project`.
+
+Quick mode: poses straight from the photos' GPS/IMU tags (or a ``cameras.json``), terrain from a
+DEM or a level plane at the take-off height, the nearest-to-nadir mosaic written as a COG.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pyproj import CRS
+
+from aeromap.camera import Pose, load_cameras, save_cameras
+from aeromap.errors import InputError
+from aeromap.geodesy import grid_convergence, lla_to_world, site_crs, ypr_to_R_wc
+from aeromap.ortho import Frame, footprint, grid_at, orthomosaic
+from aeromap.photos import Photo, Rejected, scan
+from aeromap.project import Project
+from aeromap.rasters import Grid, read_heights, write_heights
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+
+
+class Mode(str, enum.Enum):
+    """How poses and terrain are obtained."""
+
+    QUICK = "quick"   # tags only (also accepted as "fast")
+
+    @classmethod
+    def _missing_(cls, value):
+        return cls.QUICK if value == "fast" else None
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Options of ``aeromap map``."""
+
+    mode: Mode = Mode.QUICK
+    resolution: float | None = None     # output pixel size in metres; default: the photos' GSD
+    dem: Path | None = None             # terrain heights (any CRS); default: a level plane
+    ground_height: float | None = None  # that plane's height, for photos without relative altitude
+    cameras: Path | None = None         # poses and cameras from a cameras.json instead of the tags
+    feather_px: float = 12.0            # width of the blend across seams, output pixels
+    block: int = 1024                   # output window size, pixels (bounds memory)
+    cache_mb: float = 1500.0            # decoded photos kept in memory
+
+    def check(self) -> None:
+        """Fail before any work if a named input file is missing or an option is out of range."""
+        for label, path in (("DEM", self.dem), ("cameras", self.cameras)):
+            if path is not None and not Path(path).is_file():
+                raise InputError(f"{path}: {label} file not found")
+        if self.resolution is not None and self.resolution <= 0:
+            raise InputError(f"--resolution must be positive, got {self.resolution}")
+
+
+# ------------------------------------------------------------------------------------ poses
+
+
+def takeoff_height(photos: list[Photo]) -> float | None:
+    """Median of GPS altitude minus relative altitude: the take-off point's height."""
+    values = [p.alt - p.relative_alt for p in photos if p.alt is not None and p.relative_alt is not None]
+    return float(np.median(values)) if values else None
+
+
+def _headings(photos: list[Photo], xyz: np.ndarray) -> np.ndarray:
+    """Direction of travel (degrees from grid north) at each photo, in capture order."""
+    order = np.argsort([p.time.timestamp() if p.time else i for i, p in enumerate(photos)])
+    headings = np.zeros(len(photos))
+    for rank, i in enumerate(order):
+        a, b = order[max(rank - 1, 0)], order[min(rank + 1, len(order) - 1)]
+        de, dn = xyz[0, b] - xyz[0, a], xyz[1, b] - xyz[1, a]
+        headings[i] = np.degrees(np.arctan2(de, dn)) if a != b else 0.0
+    return headings
+
+
+def poses_from_tags(photos: list[Photo], crs: CRS, takeoff: float | None) -> list[Pose]:
+    """Camera poses from GPS and attitude tags (docs/coordinates.md).
+
+    Heights come from take-off height + barometric relative altitude where both are known (they
+    are steadier than GPS altitude), else from GPS altitude. Without a gimbal attitude, the
+    camera looks straight down with its top in the direction of travel.
+    """
+    alts = [takeoff + p.relative_alt if takeoff is not None and p.relative_alt is not None else p.alt
+            for p in photos]
+    xyz = lla_to_world(crs, [p.lat for p in photos], [p.lon for p in photos], alts)
+    headings = _headings(photos, xyz)
+    poses = []
+    for i, p in enumerate(photos):
+        if p.gimbal is not None:
+            yaw, pitch, roll, gamma = p.gimbal.yaw, p.gimbal.pitch, p.gimbal.roll, grid_convergence(crs, p.lat, p.lon)
+        else:
+            yaw, pitch, roll, gamma = headings[i], -90.0, 0.0, 0.0
+        poses.append(Pose(xyz[:, i], ypr_to_R_wc(yaw, pitch, roll, gamma)))
+    return poses
+
+
+def frames_from_tags(photos: list[Photo], crs: CRS, takeoff: float | None,
+                     rejected: list[Rejected]) -> list[Frame]:
+    """Frames for the photos whose camera can be built; the others go to ``rejected``."""
+    usable, cameras = [], []
+    for p in photos:
+        try:
+            cameras.append(p.camera())
+            usable.append(p)
+        except InputError as exc:
+            rejected.append(Rejected(p.name, str(exc)))
+    poses = poses_from_tags(usable, crs, takeoff) if usable else []
+    return [Frame(p.name, p.path, cam, pose) for p, cam, pose in zip(usable, cameras, poses)]
+
+
+def frames_from_file(photos: list[Photo], path: Path, rejected: list[Rejected]) -> tuple[CRS, list[Frame]]:
+    """Frames with the cameras and poses of a ``cameras.json``; photos not in it are rejected."""
+    crs_text, known = load_cameras(path)
+    frames = []
+    for p in photos:
+        if p.name not in known:
+            rejected.append(Rejected(p.name, f"not in {path.name}"))
+            continue
+        camera, pose = known[p.name]
+        frames.append(Frame(p.name, p.path, camera, pose))
+    return CRS.from_user_input(crs_text), frames
+
+
+# ---------------------------------------------------------------------------------- terrain
+
+
+def terrain_function(config: MapConfig, plane_height: float | None) -> Callable[[Grid], np.ndarray]:
+    """``heights(grid)`` → (rows, cols) float32 terrain on any grid."""
+    if config.dem is not None:
+        return lambda grid: read_heights(config.dem, grid)
+    if plane_height is None:
+        raise InputError("the photos carry no relative altitude, so the ground height is unknown: "
+                         "give --dem FILE or --ground-height METRES")
+    return lambda grid: np.full(grid.shape, plane_height, np.float32)
+
+
+# ------------------------------------------------------------------------------------- run
+
+
+def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress | None = None) -> dict:
+    """Map the photos in ``photos_dir`` into the folder ``out``; returns the report (also written)."""
+    config.check()
+    project = Project(out)
+    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
+
+    with project.stage("photos") as info:
+        found = scan(photos_dir, require_gps=True, progress=tick("photos"))
+        rejected = list(found.rejected)
+        info.update(read=len(found.photos), rejected=len(rejected))
+        if not found.photos:
+            raise InputError(f"{photos_dir}: none of the photos has a GPS position")
+
+    with project.stage("poses") as info:
+        takeoff = takeoff_height(found.photos)
+        if config.cameras is not None:
+            crs, frames = frames_from_file(found.photos, Path(config.cameras), rejected)
+        else:
+            crs = site_crs([p.lat for p in found.photos], [p.lon for p in found.photos])
+            frames = frames_from_tags(found.photos, crs, takeoff, rejected)
+        if not frames:
+            raise InputError(f"{photos_dir}: no photo could be placed ({len(rejected)} rejected)")
+        info.update(frames=len(frames), source=str(config.cameras or "tags"))
+
+    with project.stage("terrain") as info:
+        plane = config.ground_height if config.ground_height is not None else takeoff
+        heights = terrain_function(config, plane)
+        grid, gsd = output_grid(frames, crs, heights, config.resolution)
+        dtm_grid = grid_at(grid, max(64, int(max(grid.shape) * grid.res / max(10 * grid.res, 0.5))))
+        write_heights(project.dtm, heights(dtm_grid), dtm_grid)
+        info.update(source=str(config.dem or f"level plane at {plane:.2f} m"), dtm_res_m=dtm_grid.res)
+
+    with project.stage("ortho") as info:
+        info.update(orthomosaic(frames, grid, heights, project.orthophoto, gsd, config.feather_px,
+                                config.block, tick("ortho"), config.cache_mb))
+        undecodable = {item["image"] for item in info["undecodable"]}
+        rejected += [Rejected(item["image"], item["reason"]) for item in info["undecodable"]]
+
+    used = [f for f in frames if f.name not in undecodable]
+    epsg = f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.to_wkt()
+    save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in used])
+    return project.write_report({
+        "mode": config.mode.value,
+        "crs": epsg,
+        "photos_total": len(found.photos) + len(found.rejected),
+        "photos_used": len(used),
+        "photos_rejected": [{"image": r.image, "reason": r.reason} for r in rejected],
+        "reprojection_rms_px": None,
+        "gsd_m": gsd,
+        "resolution_m": grid.res,
+        "extent": list(grid.bounds),
+        "size_px": list(grid.shape),
+    })
+
+
+def output_grid(frames: list[Frame], crs: CRS, heights: Callable[[Grid], np.ndarray],
+                resolution: float | None) -> tuple[Grid, float]:
+    """The mosaic's grid (union of footprints) and the photos' median GSD in metres."""
+    centres = np.array([f.pose.C for f in frames])
+    pad = 200.0 + float(np.ptp(centres[:, :2], axis=0).max())
+    w, s = centres[:, :2].min(axis=0) - pad
+    e, n = centres[:, :2].max(axis=0) + pad
+    probe = heights(Grid.covering(crs, (w, s, e, n), max((e - w), (n - s)) / 128))
+    if not np.isfinite(probe).any():
+        raise InputError("the terrain does not cover the photos (check the DEM's extent and CRS)")
+    z = float(np.nanmedian(probe))
+    boxes = np.array([footprint(f, z, z) for f in frames])
+    bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
+    gsd = float(np.median([(f.pose.C[2] - z) / f.camera.fx for f in frames]))
+    if gsd <= 0:
+        raise InputError(f"the cameras are not above the terrain (terrain at {z:.1f} m)")
+    return Grid.covering(crs, bounds, resolution or float(f"{gsd:.2g}")), gsd

@@ -1,0 +1,85 @@
+"""The project folder: the one place that knows where each artefact lives, and stage reports."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from aeromap.rasters import atomic_path
+
+log = logging.getLogger(__name__)
+
+
+def _rss_mb() -> float:
+    """Resident memory of this process in MB (Linux /proc; 0 elsewhere)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+class _PeakSampler(threading.Thread):
+    """Samples resident memory every ``interval`` seconds while a stage runs."""
+
+    def __init__(self, interval: float = 0.05):
+        super().__init__(daemon=True)
+        self.interval = interval
+        self.peak = _rss_mb()
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self.interval):
+            self.peak = max(self.peak, _rss_mb())
+
+    def stop(self) -> float:
+        self._stop_event.set()
+        self.join()
+        return max(self.peak, _rss_mb())
+
+
+class Project:
+    """An output folder of ``aeromap map``: artefact paths, stage reports, the final report."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.stages: dict[str, dict] = {}
+
+    orthophoto = property(lambda self: self.root / "orthophoto.tif")
+    dtm = property(lambda self: self.root / "dtm.tif")
+    cameras = property(lambda self: self.root / "cameras.json")
+    report_path = property(lambda self: self.root / "report.json")
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[dict]:
+        """Time a stage and sample its peak memory; the yielded dict collects its counts."""
+        info: dict = {}
+        sampler = _PeakSampler()
+        sampler.start()
+        start = time.perf_counter()
+        log.info("stage %s: started", name)
+        try:
+            yield info
+        finally:
+            info["seconds"] = round(time.perf_counter() - start, 3)
+            info["peak_mb"] = round(sampler.stop(), 1)
+            self.stages[name] = info
+            log.info("stage %s: %.1f s, peak %.0f MB", name, info["seconds"], info["peak_mb"])
+
+    def write_json(self, path: Path, data: dict) -> None:
+        """Write ``data`` as JSON atomically."""
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(data, indent=1, default=str))
+
+    def write_report(self, report: dict) -> dict:
+        """Write ``report.json`` with the stage reports added; returns what was written."""
+        report = {**report, "stages": self.stages}
+        self.write_json(self.report_path, report)
+        return report
