@@ -159,7 +159,10 @@ class Camera:
             return self._fisheye_rays(ji)
         src = np.ascontiguousarray(ji.T).reshape(-1, 1, 2)
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        xy = cv2.undistortPointsIter(src, self.K, self.dist_coeffs, None, None, criteria)
+        if hasattr(cv2, "undistortPointsIter"):      # OpenCV 4
+            xy = cv2.undistortPointsIter(src, self.K, self.dist_coeffs, None, None, criteria)
+        else:                                         # OpenCV 5 took the criteria into undistortPoints
+            xy = cv2.undistortPoints(src, self.K, self.dist_coeffs, R=None, P=None, criteria=criteria)
         xy = xy.reshape(-1, 2).T
         rays = np.vstack([xy, np.ones(xy.shape[1])])
         return rays / np.linalg.norm(rays, axis=0)

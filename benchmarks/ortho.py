@@ -20,14 +20,16 @@ Two pixel counts are reported for each tool:
 Then one photo's two orthos are compared (grey difference, ``cv2.phaseCorrelate`` offset) and
 the two camera models are checked against each other directly on DEM points.
 
-    python benchmarks/ortho.py [--photos N] [--data DIR] [--json PATH]
+``--extend-dem`` fills the DEM's holes and pads it to cover every footprint (the same extended
+DEM for both tools), so that both fill whole footprints.
+
+    python benchmarks/ortho.py [--photos N] [--data DIR] [--json PATH] [--extend-dem]
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
-from importlib import metadata
 import json
 import os
 import platform
@@ -38,6 +40,7 @@ import threading
 import time
 import warnings
 from contextlib import contextmanager
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -231,6 +234,7 @@ class Orthority:
             return self.cameras.get(str(photo))
 
     def run(self, photo: Path, out: Path) -> None:
+        """Orthorectify ``photo`` to ``out``; its grid size is read from the file afterwards."""
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ortho = self.oty.Ortho(str(photo), str(self.dem), self.cameras.get(str(photo)), crs=self.crs)

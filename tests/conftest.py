@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 from aeromap.simulate import SurveySpec, simulate
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+#: The real data sets: $AEROMAP_SHARED_DATA, else ../shared/data beside the repository.
+SHARED_DATA = Path(os.environ.get("AEROMAP_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 
 #: A small survey: 2 lines of 4 photos, 800 × 600 px, GSD ≈ 8 cm; renders in a few seconds.
 SMALL_SURVEY = SurveySpec(seed=7, lines=2, photos_per_line=4, image_width=800, image_height=600,
@@ -16,7 +18,7 @@ SMALL_SURVEY = SurveySpec(seed=7, lines=2, photos_per_line=4, image_width=800, i
 
 
 def shared(*parts: str) -> Path:
-    """A path under ../shared/data, or skip the test with the reason."""
+    """A path under the shared data folder, or skip the test with the reason."""
     path = SHARED_DATA.joinpath(*parts)
     if not path.exists():
         pytest.skip(f"../shared/data not found: {path} (the real test data sets live there)")

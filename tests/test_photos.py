@@ -14,19 +14,14 @@ from PIL import Image
 from PIL.TiffImagePlugin import IFDRational
 
 from aeromap.errors import InputError, PhotoError
+from tests.conftest import shared as shared_path
 from aeromap.photos import (
     NO_GPS, Attitude, Photo, Rejected, Scan, is_thermal, parse_xmp, read_photo, scan,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
 def shared(sub: str) -> Path:
     """A folder of ../shared/data, or skip the test when it is missing."""
-    folder = DATA / sub
-    if not folder.is_dir():
-        pytest.skip(f"../shared/data not found: {folder}")
-    return folder
+    return shared_path(*sub.split("/"))
 
 
 # --- generated photos ------------------------------------------------------------------------

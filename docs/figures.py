@@ -1,0 +1,42 @@
+"""Make the README's pictures from finished runs (see the README for the commands).
+
+    python docs/figures.py ortho OUT.jpg ORTHO.tif [REFERENCE.tif]   # overview, or side by side
+"""
+
+from __future__ import annotations
+
+import sys
+
+import cv2
+import numpy as np
+import rasterio
+from rasterio.enums import Resampling
+from rasterio.vrt import WarpedVRT
+
+
+def overview(path: str, width: int, like: str | None = None) -> np.ndarray:
+    """An RGB (rows, cols, 3) uint8 overview of a raster, white where there is no data."""
+    with rasterio.open(like or path) as grid_src:
+        crs, bounds = grid_src.crs, grid_src.bounds
+        scale = (bounds.right - bounds.left) / width
+        height = int((bounds.top - bounds.bottom) / scale)
+    transform = rasterio.transform.from_bounds(*bounds, width, height)
+    with rasterio.open(path) as src, WarpedVRT(src, crs=crs, transform=transform, width=width,
+                                               height=height, resampling=Resampling.average) as vrt:
+        rgb = vrt.read([1, 2, 3])
+        alpha = vrt.read(4) if src.count == 4 else np.full(rgb.shape[1:], 255, np.uint8)
+    rgb = np.where(alpha > 0, rgb, 255)
+    return np.moveaxis(rgb, 0, 2).astype(np.uint8)
+
+
+def main(out: str, ortho: str, reference: str | None = None, width: int = 640) -> None:
+    images = [overview(ortho, width)]
+    if reference:
+        images = [overview(reference, width, like=ortho), images[0]]
+    gap = np.full((images[0].shape[0], 12, 3), 255, np.uint8)
+    row = np.hstack([images[0]] + [x for im in images[1:] for x in (gap, im)])
+    cv2.imwrite(out, cv2.cvtColor(row, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+
+
+if __name__ == "__main__":
+    main(sys.argv[2], *sys.argv[3:]) if sys.argv[1] == "ortho" else sys.exit(__doc__)
