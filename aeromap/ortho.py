@@ -19,8 +19,9 @@ import numpy as np
 from numba import njit, prange
 
 from aeromap.camera import Camera, Pose, distort
-from aeromap.errors import PhotoError
+from aeromap.errors import InputError, PhotoError
 from aeromap.rasters import CogWriter, Grid, atomic_path, open_rgba
+from aeromap.terrain import Terrain, height_at
 
 log = logging.getLogger(__name__)
 
@@ -38,50 +39,92 @@ class Frame:
     pose: Pose
 
 
+@njit(cache=True, inline="always")
+def _project(model, cam, d, R_cw, C, e, n, z):
+    """World point → ``(u, v, tan off-nadir, ok)`` in one photo (see :func:`backproject`)."""
+    dx, dy, dz = e - C[0], n - C[1], z - C[2]
+    xc = R_cw[0, 0] * dx + R_cw[0, 1] * dy + R_cw[0, 2] * dz
+    yc = R_cw[1, 0] * dx + R_cw[1, 1] * dy + R_cw[1, 2] * dz
+    zc = R_cw[2, 0] * dx + R_cw[2, 1] * dy + R_cw[2, 2] * dz
+    if not (zc > 0.0 and dz < 0.0):           # behind, above the camera, or NaN height
+        return -1.0, -1.0, np.inf, False
+    x, y = xc / zc, yc / zc
+    if x * x + y * y > cam[6]:                 # far outside the field of view: the distortion
+        return -1.0, -1.0, np.inf, False       # polynomial may fold such points back inside
+    xd, yd = distort(model, d, x, y)
+    return cam[0] * xd + cam[2], cam[1] * yd + cam[3], np.sqrt(dx * dx + dy * dy) / -dz, True
+
+
 @njit(parallel=True, cache=True)
-def backproject(model: int, k: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C: np.ndarray,
-                e: np.ndarray, n: np.ndarray, z: np.ndarray, size: np.ndarray,
-                map_x: np.ndarray, map_y: np.ndarray, score: np.ndarray) -> None:
-    """Project grid points into one photo.
+def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C: np.ndarray,
+                e0: float, n0: float, res: float, heights: np.ndarray, geo: np.ndarray, step: int,
+                offset: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, score: np.ndarray) -> None:
+    """Project the terrain under the pixel centres of a grid window into one photo.
 
-    ``e`` (cols,), ``n`` (rows,) world pixel centres; ``z`` (rows, cols) heights (NaN = none);
-    ``k`` = (fx, fy, cx, cy); ``size`` = (width, height). Writes ``map_x``, ``map_y`` (rows, cols)
-    float32 photo pixel coordinates and ``score`` = tan(off-nadir angle), ``inf`` where the photo
-    does not see the point.
+    The window's pixel (row r, col c) is at world ``(e0 + c·res, n0 − r·res)``; heights come from
+    the terrain grid ``heights`` with ``geo`` = (left, top, res), bilinearly. ``cam`` = (fx, fy,
+    cx, cy, width, height, max r² of normalised rays). Points are projected exactly on a lattice
+    every ``step`` pixels, starting ``offset`` = (rows, cols) before the window so that every
+    window of a grid shares one lattice, and interpolated bilinearly in between (exactly
+    wherever a lattice corner is invalid). Writes ``map_x``, ``map_y`` (rows, cols) float32 photo pixel coordinates
+    and ``score`` = tan(off-nadir angle), ``inf`` where the photo does not see the point.
     """
-    rows, cols = z.shape
-    for r in prange(rows):
-        for c in range(cols):
-            dx, dy, dz = e[c] - C[0], n[r] - C[1], z[r, c] - C[2]
-            xc = R_cw[0, 0] * dx + R_cw[0, 1] * dy + R_cw[0, 2] * dz
-            yc = R_cw[1, 0] * dx + R_cw[1, 1] * dy + R_cw[1, 2] * dz
-            zc = R_cw[2, 0] * dx + R_cw[2, 1] * dy + R_cw[2, 2] * dz
-            s = np.inf
-            u = -1.0
-            v = -1.0
-            if zc > 0.0 and dz < 0.0:
-                xd, yd = distort(model, d, xc / zc, yc / zc)
-                u = k[0] * xd + k[2]
-                v = k[1] * yd + k[3]
-                tan = np.sqrt(dx * dx + dy * dy) / -dz
-                if 0.0 <= u <= size[0] - 1.0 and 0.0 <= v <= size[1] - 1.0 and tan < MAX_OFF_NADIR_TAN:
-                    s = tan
-            map_x[r, c] = u
-            map_y[r, c] = v
-            score[r, c] = s
+    rows, cols = map_x.shape
+    ro, co = offset[0], offset[1]
+    lr, lc = (rows - 1 + ro) // step + 2, (cols - 1 + co) // step + 2
+    lu, lv, lt = np.empty((lr, lc)), np.empty((lr, lc)), np.empty((lr, lc))
+    lok = np.empty((lr, lc), np.bool_)
+    for i in prange(lr):
+        n = n0 - (i * step - ro) * res
+        for j in range(lc):
+            e = e0 + (j * step - co) * res
+            lu[i, j], lv[i, j], lt[i, j], lok[i, j] = _project(model, cam, d, R_cw, C, e, n,
+                                                               height_at(heights, geo, e, n))
+    for i in prange(lr - 1):
+        for j in range(lc - 1):
+            exact = not (lok[i, j] and lok[i, j + 1] and lok[i + 1, j] and lok[i + 1, j + 1])
+            for r in range(max(i * step - ro, 0), min((i + 1) * step - ro, rows)):
+                a = (r + ro - i * step) / step
+                for c in range(max(j * step - co, 0), min((j + 1) * step - co, cols)):
+                    if exact:
+                        e, n = e0 + c * res, n0 - r * res
+                        u, v, t, ok = _project(model, cam, d, R_cw, C, e, n, height_at(heights, geo, e, n))
+                    else:
+                        b = (c + co - j * step) / step
+                        w00, w01, w10, w11 = (1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b
+                        u = w00 * lu[i, j] + w01 * lu[i, j + 1] + w10 * lu[i + 1, j] + w11 * lu[i + 1, j + 1]
+                        v = w00 * lv[i, j] + w01 * lv[i, j + 1] + w10 * lv[i + 1, j] + w11 * lv[i + 1, j + 1]
+                        t = w00 * lt[i, j] + w01 * lt[i, j + 1] + w10 * lt[i + 1, j] + w11 * lt[i + 1, j + 1]
+                        ok = True
+                    if ok and 0.0 <= u <= cam[4] - 1.0 and 0.0 <= v <= cam[5] - 1.0 and t < MAX_OFF_NADIR_TAN:
+                        map_x[r, c], map_y[r, c], score[r, c] = u, v, t
+                    else:
+                        map_x[r, c], map_y[r, c], score[r, c] = -1.0, -1.0, np.inf
 
 
-def project_grid(frame: Frame, e: np.ndarray, n: np.ndarray, z: np.ndarray,
-                 camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(map_x, map_y, score)`` of grid points in ``frame`` (see :func:`backproject`)."""
+def lattice_step(terrain: Terrain, res: float) -> int:
+    """Exact projections every this many output pixels: at most 8, and at least two per terrain
+    cell so that the terrain's own bilinear surface is followed (< 0.01 px interpolation error)."""
+    return int(min(8, max(1, terrain.grid.res // (2 * res))))
+
+
+def project_grid(frame: Frame, sub: Grid, terrain: Terrain, camera: Camera | None = None,
+                 step: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(map_x, map_y, score)`` (rows, cols) of the terrain under the window ``sub`` in
+    ``frame`` (see :func:`backproject`); ``camera`` overrides the frame's (a reduced photo),
+    ``step`` the lattice spacing (1 = every pixel exactly)."""
     cam = camera or frame.camera
-    shape = z.shape
-    map_x, map_y = np.empty(shape, np.float32), np.empty(shape, np.float32)
-    score = np.empty(shape, np.float32)
-    backproject(cam.model_code, np.array([cam.fx, cam.fy, cam.cx, cam.cy]), cam.dist_coeffs,
-                np.ascontiguousarray(frame.pose.R_wc.T), np.asarray(frame.pose.C, float),
-                e, n, np.ascontiguousarray(z, dtype=np.float32),
-                np.array([cam.width, cam.height], float), map_x, map_y, score)
+    map_x, map_y = np.empty(sub.shape, np.float32), np.empty(sub.shape, np.float32)
+    score = np.empty(sub.shape, np.float32)
+    corners = cam.rays(np.array([[0.0, cam.width - 1.0, 0.0, cam.width - 1.0],
+                                 [0.0, 0.0, cam.height - 1.0, cam.height - 1.0]]))
+    max_r2 = 1.2 * float(np.max((corners[0] ** 2 + corners[1] ** 2) / corners[2] ** 2))
+    params = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, max_r2])
+    step = step or lattice_step(terrain, sub.res)
+    offset = np.array([round(-sub.top / sub.res) % step, round(sub.left / sub.res) % step])
+    backproject(cam.model_code, params, cam.dist_coeffs, np.ascontiguousarray(frame.pose.R_wc.T),
+                np.asarray(frame.pose.C, float), sub.left + sub.res / 2, sub.top - sub.res / 2,
+                sub.res, terrain.heights, terrain.geo, step, offset, map_x, map_y, score)
     return map_x, map_y, score
 
 
@@ -107,6 +150,31 @@ def footprint(frame: Frame, z_min: float, z_max: float) -> tuple[float, float, f
     border = np.hstack([[t * w, 0 * t], [t * w, 0 * t + h], [0 * t, t * h], [0 * t + w, t * h]])
     pts = np.hstack([ground_points(cam, frame.pose, border, z) for z in (z_min, z_max)])
     return float(pts[0].min()), float(pts[1].min()), float(pts[0].max()), float(pts[1].max())
+
+
+def seen_bounds(frame: Frame, terrain: Terrain) -> tuple[float, float, float, float] | None:
+    """Bounds (w, s, e, n) of the terrain cells that the photo sees, or None if it sees none.
+
+    Tighter than :func:`footprint` where the terrain covers only part of the photo.
+    """
+    box = footprint(frame, *terrain.z_range)
+    g = terrain.grid
+    c0, c1 = max(int((box[0] - g.left) // g.res), 0), min(int(np.ceil((box[2] - g.left) / g.res)), g.shape[1])
+    r0, r1 = max(int((g.top - box[3]) // g.res), 0), min(int(np.ceil((g.top - box[1]) / g.res)), g.shape[0])
+    if r1 - r0 < 3 or c1 - c0 < 3:      # a plane or a DEM coarser than the photo: the footprint
+        return box if r1 > r0 and c1 > c0 else None
+    e = g.left + (np.arange(c0, c1) + 0.5) * g.res
+    n = g.top - (np.arange(r0, r1) + 0.5) * g.res
+    ee, nn = np.meshgrid(e, n)
+    zz = terrain.heights[r0:r1, c0:c1]
+    ok = np.isfinite(zz)
+    ji = frame.camera.project(np.vstack([ee[ok], nn[ok], zz[ok]]), frame.pose)
+    inside = (ji[0] >= -g.res) & (ji[0] <= frame.camera.width) & (ji[1] >= -1) & (ji[1] <= frame.camera.height)
+    if not inside.any():
+        return None
+    e_in, n_in = ee[ok][inside], nn[ok][inside]
+    return (max(e_in.min() - g.res, box[0]), max(n_in.min() - g.res, box[1]),
+            min(e_in.max() + g.res, box[2]), min(n_in.max() + g.res, box[3]))
 
 
 class PhotoCache:
@@ -160,26 +228,26 @@ def _overlap(sub: Grid, box) -> tuple[slice, slice] | None:
     return (slice(r0, r1), slice(c0, c1)) if r1 > r0 and c1 > c0 else None
 
 
-def mosaic_window(frames: list[Frame], boxes: np.ndarray, sub: Grid, z: np.ndarray,
-                  cache: PhotoCache, feather_tan: float) -> np.ndarray:
-    """Mosaic one output window: (4, rows, cols) uint8 RGBA.
+def mosaic_window(frames: list[Frame], boxes: np.ndarray, sub: Grid, terrain: Terrain,
+                  cache: PhotoCache, feather_tan: float) -> np.ndarray | None:
+    """Mosaic one output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it.
 
-    ``boxes`` (len(frames), 4) are the frames' footprint bounds; ``z`` (rows, cols) heights.
-    Each photo is projected only over the part of the window its footprint covers.
+    ``boxes`` (len(frames), 4) are the frames' footprint bounds. Each photo is projected only
+    over the part of the window its footprint covers.
     """
-    e, n = sub.centres()
     best = np.full(sub.shape, np.inf, np.float32)
     candidates = []
     for frame, box in zip(frames, boxes):
         part = _overlap(sub, box)
         if part is None:
             continue
-        rows, cols = part
         cam = frame.camera.scaled(1 / cache.reduction)
-        map_x, map_y, score = project_grid(frame, e[cols], n[rows], z[part], cam)
+        map_x, map_y, score = project_grid(frame, sub.part(*part), terrain, cam)
         if np.isfinite(score).any() and cache.get(frame) is not None:
             candidates.append((frame, part, map_x, map_y, score))
             np.minimum(best[part], score, out=best[part])
+    if not candidates:
+        return None
     acc = np.zeros(sub.shape + (3,), np.float32)
     total = np.zeros(sub.shape, np.float32)
     for frame, part, map_x, map_y, score in candidates:
@@ -199,30 +267,27 @@ def mosaic_window(frames: list[Frame], boxes: np.ndarray, sub: Grid, z: np.ndarr
     return out
 
 
-def orthomosaic(frames: list[Frame], grid: Grid, heights: Callable[[Grid], np.ndarray], path,
-                gsd: float, feather_px: float = 12.0, block: int = 1024,
-                progress: Callable[[int, int], None] | None = None,
-                cache_mb: float = 1500.0) -> dict:
+def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
+                feather_px: float = 12.0, block: int = 1024,
+                progress: Callable[[int, int], None] | None = None, cache_mb: float = 1500.0) -> dict:
     """Write the nearest-to-nadir mosaic of ``frames`` on ``grid`` as an RGBA COG at ``path``.
 
-    ``heights(sub_grid)`` returns the terrain (rows, cols) of a window. Memory is bounded by the
-    window size and the photo cache, not by the mosaic size. Returns counts for the report.
+    Memory is bounded by the window size and the photo cache, not by the mosaic size.
+    Returns counts for the report.
     """
     cache = PhotoCache(reduction_for(grid.res, gsd), cache_mb)
-    z_probe = heights(grid_at(grid, 64))
-    z_min, z_max = float(np.nanmin(z_probe)), float(np.nanmax(z_probe))
-    boxes = np.array([footprint(f, z_min - 5, z_max + 5) for f in frames])
+    z_min, z_max = terrain.z_range
+    boxes = np.array([footprint(f, z_min, z_max) for f in frames])
     mean_height = float(np.median([f.pose.C[2] for f in frames])) - z_min
     feather_tan = 2 * feather_px * grid.res / max(mean_height, 1.0)
     windows = list(grid.windows(block))
     filled = 0
     with CogWriter(path, grid) as writer:
         for i, window in enumerate(windows):
-            sub = grid.window_grid(window)
-            z = heights(sub)
-            rgba = mosaic_window(frames, boxes, sub, z, cache, feather_tan)
-            filled += int(np.count_nonzero(rgba[3]))
-            writer.write(window, rgba)
+            rgba = mosaic_window(frames, boxes, grid.window_grid(window), terrain, cache, feather_tan)
+            if rgba is not None:
+                filled += int(np.count_nonzero(rgba[3]))
+                writer.write(window, rgba)
             if progress:
                 progress(i + 1, len(windows))
     return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]),
@@ -230,32 +295,32 @@ def orthomosaic(frames: list[Frame], grid: Grid, heights: Callable[[Grid], np.nd
             "undecodable": [{"image": k, "reason": v} for k, v in cache.failed.items()]}
 
 
-def grid_at(grid: Grid, size: int) -> Grid:
-    """A coarse grid of about ``size`` × ``size`` pixels over the same bounds."""
-    res = max(grid.shape) * grid.res / size
-    return Grid.covering(grid.crs, grid.bounds, res)
-
-
-def ortho_photo(frame: Frame, grid_crs, heights: Callable[[Grid], np.ndarray],
-                z_range: tuple[float, float], res: float, path, block: int = 1024,
+def ortho_photo(frame: Frame, terrain: Terrain, res: float, path, block: int = 1024,
                 compress: str = "deflate") -> dict:
     """Orthorectify one photo onto its own north-up grid at ``res``: an RGBA GeoTIFF at ``path``.
 
-    The grid covers the footprint over the terrain heights ``z_range`` (min, max); it is
-    processed window by window, so memory is the photo plus one window.
+    The grid covers the photo's footprint where the terrain is known; it is processed window by
+    window (windows the photo does not see are left unwritten), so memory is the photo plus one
+    window.
     """
-    grid = Grid.covering(grid_crs, footprint(frame, *z_range), res)
+    bounds = seen_bounds(frame, terrain)
+    if bounds is None:
+        raise InputError(f"{frame.name}: the photo does not see the terrain")
+    grid = Grid.covering(terrain.grid.crs, bounds, res)
     image = PhotoCache().get(frame)
     if image is None:
         raise PhotoError(f"{frame.name}: cannot decode the image")
+    filled = 0
     with atomic_path(path) as tmp, open_rgba(tmp, grid, compress) as dst:
         for window in grid.windows(block):
-            sub = grid.window_grid(window)
-            e, n = sub.centres()
-            map_x, map_y, score = project_grid(frame, e, n, heights(sub))
-            rgba = np.empty((4,) + sub.shape, np.uint8)
+            map_x, map_y, score = project_grid(frame, grid.window_grid(window), terrain)
+            seen = np.isfinite(score)
+            if not seen.any():
+                continue
+            rgba = np.empty((4,) + seen.shape, np.uint8)
             sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             rgba[:3] = np.moveaxis(sampled, 2, 0)
-            rgba[3] = np.where(np.isfinite(score), 255, 0)
+            rgba[3] = seen * np.uint8(255)
+            filled += int(np.count_nonzero(seen))
             dst.write(rgba, window=window)
-    return {"pixels": grid.shape[0] * grid.shape[1], "shape": grid.shape}
+    return {"pixels": grid.shape[0] * grid.shape[1], "pixels_filled": filled, "shape": grid.shape}

@@ -18,10 +18,11 @@ from pyproj import CRS
 from aeromap.camera import Pose, load_cameras, save_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import grid_convergence, lla_to_world, site_crs, ypr_to_R_wc
-from aeromap.ortho import Frame, footprint, grid_at, orthomosaic
+from aeromap.ortho import Frame, footprint, orthomosaic
 from aeromap.photos import Photo, Rejected, scan
 from aeromap.project import Project
-from aeromap.rasters import Grid, read_heights, write_heights
+from aeromap.rasters import Grid, write_heights
+from aeromap.terrain import Terrain
 
 log = logging.getLogger(__name__)
 
@@ -131,14 +132,15 @@ def frames_from_file(photos: list[Photo], path: Path, rejected: list[Rejected]) 
 # ---------------------------------------------------------------------------------- terrain
 
 
-def terrain_function(config: MapConfig, plane_height: float | None) -> Callable[[Grid], np.ndarray]:
-    """``heights(grid)`` → (rows, cols) float32 terrain on any grid."""
+def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height: float | None) -> Terrain:
+    """The DEM of ``config`` in the site CRS, or a level plane at ``plane_height`` under the photos."""
     if config.dem is not None:
-        return lambda grid: read_heights(config.dem, grid)
+        return Terrain.from_dem(config.dem, crs)
     if plane_height is None:
         raise InputError("the photos carry no relative altitude, so the ground height is unknown: "
                          "give --dem FILE or --ground-height METRES")
-    return lambda grid: np.full(grid.shape, plane_height, np.float32)
+    centre = np.median([f.pose.C[:2] for f in frames], axis=0)
+    return Terrain.level(crs, plane_height, (float(centre[0]), float(centre[1])))
 
 
 # ------------------------------------------------------------------------------------- run
@@ -170,14 +172,14 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
 
     with project.stage("terrain") as info:
         plane = config.ground_height if config.ground_height is not None else takeoff
-        heights = terrain_function(config, plane)
-        grid, gsd = output_grid(frames, crs, heights, config.resolution)
-        dtm_grid = grid_at(grid, max(64, int(max(grid.shape) * grid.res / max(10 * grid.res, 0.5))))
-        write_heights(project.dtm, heights(dtm_grid), dtm_grid)
+        terrain = load_terrain(config, crs, frames, plane)
+        grid, gsd = output_grid(frames, terrain, config.resolution)
+        dtm_grid = Grid.covering(crs, grid.bounds, max(10 * grid.res, 0.5))
+        write_heights(project.dtm, terrain.sample(dtm_grid), dtm_grid)
         info.update(source=str(config.dem or f"level plane at {plane:.2f} m"), dtm_res_m=dtm_grid.res)
 
     with project.stage("ortho") as info:
-        info.update(orthomosaic(frames, grid, heights, project.orthophoto, gsd, config.feather_px,
+        info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
                                 config.block, tick("ortho"), config.cache_mb))
         undecodable = {item["image"] for item in info["undecodable"]}
         rejected += [Rejected(item["image"], item["reason"]) for item in info["undecodable"]]
@@ -199,20 +201,16 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
     })
 
 
-def output_grid(frames: list[Frame], crs: CRS, heights: Callable[[Grid], np.ndarray],
-                resolution: float | None) -> tuple[Grid, float]:
-    """The mosaic's grid (union of footprints) and the photos' median GSD in metres."""
-    centres = np.array([f.pose.C for f in frames])
-    pad = 200.0 + float(np.ptp(centres[:, :2], axis=0).max())
-    w, s = centres[:, :2].min(axis=0) - pad
-    e, n = centres[:, :2].max(axis=0) + pad
-    probe = heights(Grid.covering(crs, (w, s, e, n), max((e - w), (n - s)) / 128))
-    if not np.isfinite(probe).any():
-        raise InputError("the terrain does not cover the photos (check the DEM's extent and CRS)")
-    z = float(np.nanmedian(probe))
+def output_grid(frames: list[Frame], terrain: Terrain, resolution: float | None) -> tuple[Grid, float]:
+    """The mosaic's grid (footprints where the terrain is known) and the photos' median GSD (m)."""
+    z = float(np.nanmedian(terrain.heights))
     boxes = np.array([footprint(f, z, z) for f in frames])
-    bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
+    tw, ts, te, tn = terrain.data_bounds
+    bounds = (max(boxes[:, 0].min(), tw), max(boxes[:, 1].min(), ts),
+              min(boxes[:, 2].max(), te), min(boxes[:, 3].max(), tn))
+    if bounds[0] >= bounds[2] or bounds[1] >= bounds[3]:
+        raise InputError("the terrain does not cover the photos (check the DEM's extent and CRS)")
     gsd = float(np.median([(f.pose.C[2] - z) / f.camera.fx for f in frames]))
     if gsd <= 0:
         raise InputError(f"the cameras are not above the terrain (terrain at {z:.1f} m)")
-    return Grid.covering(crs, bounds, resolution or float(f"{gsd:.2g}")), gsd
+    return Grid.covering(terrain.grid.crs, bounds, resolution or float(f"{gsd:.2g}")), gsd

@@ -14,13 +14,10 @@ from pathlib import Path
 import numpy as np
 import rasterio
 from rasterio.crs import CRS
-from rasterio.enums import Resampling
 from rasterio.shutil import copy as rio_copy
 from rasterio.transform import Affine
-from rasterio.warp import reproject
 from rasterio.windows import Window
 
-from aeromap.errors import GeoError, InputError
 
 NODATA_HEIGHT = -9999.0
 
@@ -59,6 +56,10 @@ class Grid:
             self.crs, self.left + window.col_off * self.res, self.top - window.row_off * self.res,
             self.res, (int(window.height), int(window.width)),
         )
+
+    def part(self, rows: slice, cols: slice) -> "Grid":
+        """The sub-grid of the given row and column slices."""
+        return self.window_grid(Window(cols.start, rows.start, cols.stop - cols.start, rows.stop - rows.start))
 
     def windows(self, size: int = 1024) -> Iterator[Window]:
         """Row-major blocks of at most ``size`` × ``size`` pixels."""
@@ -115,30 +116,14 @@ def write_rgb(path, rgb: np.ndarray, grid: Grid) -> None:
             dst.write(np.moveaxis(rgb, 2, 0))
 
 
-def read_heights(path, grid: Grid) -> np.ndarray:
-    """A height raster (any CRS, resolution) resampled bilinearly onto ``grid``; NaN where unknown."""
-    out = np.full(grid.shape, np.nan, dtype=np.float32)
-    try:
-        with rasterio.open(path) as src:
-            if src.crs is None:
-                raise GeoError(f"{path}: the raster has no CRS")
-            reproject(
-                rasterio.band(src, 1), out, dst_transform=grid.transform, dst_crs=grid.crs,
-                dst_nodata=np.nan, resampling=Resampling.bilinear,
-            )
-    except rasterio.errors.RasterioIOError as exc:
-        raise InputError(f"{path}: cannot read raster ({exc})") from exc
-    return out
-
-
 def open_rgba(path, grid: Grid, compress: str | None = None, bands: int = 4):
     """A tiled GeoTIFF on ``grid`` open for writing RGB(A) uint8 windows."""
-    options = {"compress": compress} if compress else {}
+    options = {"compress": compress, "num_threads": "ALL_CPUS"} if compress else {}
     return rasterio.open(
         path, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=bands,
         dtype="uint8", crs=grid.crs, transform=grid.transform, tiled=True, blockxsize=512,
         blockysize=512, BIGTIFF="IF_SAFER", photometric="RGB", alpha="YES" if bands == 4 else "NO",
-        **options,
+        SPARSE_OK="TRUE", **options,
     )
 
 

@@ -9,10 +9,8 @@ interleaved and alternating which tool goes first.
 
 Two pixel counts are reported for each tool:
 
-* **grid** pixels: width × height of the written raster. aeromap's grid is the bounding box of
-  the photo's footprint over the DEM's height range; orthority crops its grid to where the DEM
-  has data. With a DEM smaller than the footprints (as here) the two grids differ a lot, so this
-  count is not comparable between the tools.
+* **grid** pixels: width × height of the written raster. Both tools crop the photo's footprint
+  to where the DEM has data, but the bounding boxes differ a little.
 * **filled** pixels: output pixels that carry data (aeromap: alpha 255; orthority: not nodata).
   Both tools fill the same ground, so ``filled px/s`` is the like-for-like throughput and the
   headline ratio.
@@ -202,11 +200,10 @@ class Aeromap:
 
     def run(self, photo: Path, out: Path) -> int:
         from aeromap.ortho import ortho_photo
-        from aeromap.rasters import read_heights
+        from aeromap.terrain import Terrain
 
-        dem = self.dem
-        r = ortho_photo(self.frames[photo.name], self.crs, lambda g: read_heights(dem, g),
-                        self.z_range, RES, out, compress=COMPRESS)
+        terrain = Terrain.from_dem(self.dem, self.crs)     # per photo, as orthority does
+        r = ortho_photo(self.frames[photo.name], terrain, RES, out, compress=COMPRESS)
         return int(r["pixels"])
 
     def filled(self, out: Path) -> int:
