@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,8 +66,8 @@ def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C:
     the terrain grid ``heights`` with ``geo`` = (left, top, res), bilinearly. ``cam`` = (fx, fy,
     cx, cy, width, height, max r² of normalised rays). Points are projected exactly on a lattice
     every ``step`` pixels, starting ``offset`` = (rows, cols) before the window so that every
-    window of a grid shares one lattice, and interpolated bilinearly in between (exactly
-    wherever a lattice corner is invalid). Writes ``map_x``, ``map_y`` (rows, cols) float32 photo pixel coordinates
+    window of a grid shares one lattice, and interpolated bilinearly in between; cells with
+    some invalid corners are projected pixel by pixel, cells with none valid are left unseen. Writes ``map_x``, ``map_y`` (rows, cols) float32 photo pixel coordinates
     and ``score`` = tan(off-nadir angle), ``inf`` where the photo does not see the point.
     """
     rows, cols = map_x.shape
@@ -81,25 +82,39 @@ def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C:
             lu[i, j], lv[i, j], lt[i, j], lok[i, j] = _project(model, cam, d, R_cw, C, e, n,
                                                                height_at(heights, geo, e, n))
     for i in prange(lr - 1):
-        for j in range(lc - 1):
-            exact = not (lok[i, j] and lok[i, j + 1] and lok[i + 1, j] and lok[i + 1, j + 1])
-            for r in range(max(i * step - ro, 0), min((i + 1) * step - ro, rows)):
-                a = (r + ro - i * step) / step
-                for c in range(max(j * step - co, 0), min((j + 1) * step - co, cols)):
-                    if exact:
+        for r in range(max(i * step - ro, 0), min((i + 1) * step - ro, rows)):
+            a = (r + ro - i * step) / step
+            for j in range(lc - 1):
+                c0, c1 = max(j * step - co, 0), min((j + 1) * step - co, cols)
+                if lok[i, j] and lok[i, j + 1] and lok[i + 1, j] and lok[i + 1, j + 1]:
+                    # values on this row at the cell's left and right lattice columns, then steps
+                    u = (1 - a) * lu[i, j] + a * lu[i + 1, j]
+                    v = (1 - a) * lv[i, j] + a * lv[i + 1, j]
+                    t = (1 - a) * lt[i, j] + a * lt[i + 1, j]
+                    du = ((1 - a) * lu[i, j + 1] + a * lu[i + 1, j + 1] - u) / step
+                    dv = ((1 - a) * lv[i, j + 1] + a * lv[i + 1, j + 1] - v) / step
+                    dt = ((1 - a) * lt[i, j + 1] + a * lt[i + 1, j + 1] - t) / step
+                    first = c0 + co - j * step
+                    u, v, t = u + first * du, v + first * dv, t + first * dt
+                    for c in range(c0, c1):
+                        _store(cam, r, c, u, v, t, True, map_x, map_y, score)
+                        u, v, t = u + du, v + dv, t + dt
+                elif not (lok[i, j] or lok[i, j + 1] or lok[i + 1, j] or lok[i + 1, j + 1]):
+                    for c in range(c0, c1):     # no terrain or out of view at all four corners
+                        map_x[r, c], map_y[r, c], score[r, c] = -1.0, -1.0, np.inf
+                else:
+                    for c in range(c0, c1):
                         e, n = e0 + c * res, n0 - r * res
                         u, v, t, ok = _project(model, cam, d, R_cw, C, e, n, height_at(heights, geo, e, n))
-                    else:
-                        b = (c + co - j * step) / step
-                        w00, w01, w10, w11 = (1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b
-                        u = w00 * lu[i, j] + w01 * lu[i, j + 1] + w10 * lu[i + 1, j] + w11 * lu[i + 1, j + 1]
-                        v = w00 * lv[i, j] + w01 * lv[i, j + 1] + w10 * lv[i + 1, j] + w11 * lv[i + 1, j + 1]
-                        t = w00 * lt[i, j] + w01 * lt[i, j + 1] + w10 * lt[i + 1, j] + w11 * lt[i + 1, j + 1]
-                        ok = True
-                    if ok and 0.0 <= u <= cam[4] - 1.0 and 0.0 <= v <= cam[5] - 1.0 and t < MAX_OFF_NADIR_TAN:
-                        map_x[r, c], map_y[r, c], score[r, c] = u, v, t
-                    else:
-                        map_x[r, c], map_y[r, c], score[r, c] = -1.0, -1.0, np.inf
+                        _store(cam, r, c, u, v, t, ok, map_x, map_y, score)
+
+
+@njit(cache=True, inline="always")
+def _store(cam, r, c, u, v, t, ok, map_x, map_y, score) -> None:
+    if ok and 0.0 <= u <= cam[4] - 1.0 and 0.0 <= v <= cam[5] - 1.0 and t < MAX_OFF_NADIR_TAN:
+        map_x[r, c], map_y[r, c], score[r, c] = u, v, t
+    else:
+        map_x[r, c], map_y[r, c], score[r, c] = -1.0, -1.0, np.inf
 
 
 def lattice_step(terrain: Terrain, res: float) -> int:
@@ -295,19 +310,19 @@ def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: fl
             "undecodable": [{"image": k, "reason": v} for k, v in cache.failed.items()]}
 
 
-def ortho_photo(frame: Frame, terrain: Terrain, res: float, path, block: int = 1024,
-                compress: str = "deflate") -> dict:
+def ortho_photo(frame: Frame, terrain: Terrain, res: float, path, block: int = 2048,
+                compress: str = "deflate", image: np.ndarray | None = None) -> dict:
     """Orthorectify one photo onto its own north-up grid at ``res``: an RGBA GeoTIFF at ``path``.
 
     The grid covers the photo's footprint where the terrain is known; it is processed window by
     window (windows the photo does not see are left unwritten), so memory is the photo plus one
-    window.
+    window. ``image``: the photo's pixels if already decoded (RGB, as stored).
     """
     bounds = seen_bounds(frame, terrain)
     if bounds is None:
         raise InputError(f"{frame.name}: the photo does not see the terrain")
     grid = Grid.covering(terrain.grid.crs, bounds, res)
-    image = PhotoCache().get(frame)
+    image = PhotoCache().get(frame) if image is None else image
     if image is None:
         raise PhotoError(f"{frame.name}: cannot decode the image")
     filled = 0
@@ -324,3 +339,28 @@ def ortho_photo(frame: Frame, terrain: Terrain, res: float, path, block: int = 1
             filled += int(np.count_nonzero(seen))
             dst.write(rgba, window=window)
     return {"pixels": grid.shape[0] * grid.shape[1], "pixels_filled": filled, "shape": grid.shape}
+
+
+def ortho_photos(frames: list[Frame], terrain: Terrain, res: float, folder, compress: str = "deflate",
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, dict]:
+    """Orthorectify each photo into ``folder/<stem>.tif``, decoding the next photo while the
+    current one is projected and written. Returns each photo's :func:`ortho_photo` counts, or
+    ``{"error": reason}`` for a photo that cannot be used."""
+    folder = Path(folder)
+    results: dict[str, dict] = {}
+    cache = PhotoCache(budget_mb=0)          # keeps only the photo being decoded last
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(cache.get, frames[0]) if frames else None
+        for i, frame in enumerate(frames):
+            image = pending.result()
+            pending = pool.submit(cache.get, frames[i + 1]) if i + 1 < len(frames) else None
+            try:
+                if image is None:
+                    raise PhotoError(f"{frame.name}: {cache.failed[frame.name]}")
+                results[frame.name] = ortho_photo(frame, terrain, res, folder / f"{Path(frame.name).stem}.tif",
+                                                  compress=compress, image=image)
+            except InputError as exc:
+                results[frame.name] = {"error": str(exc)}
+            if progress:
+                progress(i + 1, len(frames))
+    return results

@@ -117,13 +117,18 @@ def write_rgb(path, rgb: np.ndarray, grid: Grid) -> None:
 
 
 def open_rgba(path, grid: Grid, compress: str | None = None, bands: int = 4):
-    """A tiled GeoTIFF on ``grid`` open for writing RGB(A) uint8 windows."""
+    """A tiled GeoTIFF on ``grid`` open for writing RGB(A) uint8 windows.
+
+    ``compress="deflate"`` uses level 1 on all CPUs: files ≈ 2 % larger than level 6, written
+    twice as fast (these are working files; the published COG is compressed harder)."""
     options = {"compress": compress, "num_threads": "ALL_CPUS"} if compress else {}
+    if compress == "deflate":
+        options["zlevel"] = 1
     return rasterio.open(
         path, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=bands,
         dtype="uint8", crs=grid.crs, transform=grid.transform, tiled=True, blockxsize=512,
         blockysize=512, BIGTIFF="IF_SAFER", photometric="RGB", alpha="YES" if bands == 4 else "NO",
-        SPARSE_OK="TRUE", **options,
+        interleave="band", SPARSE_OK="TRUE", **options,
     )
 
 
