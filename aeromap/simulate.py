@@ -80,6 +80,10 @@ class SurveySpec:
         return self.altitude / self.camera.fx
 
 
+#: DSM cells per block of the ray-caster's max-height grid.
+COARSE_BLOCK = 8
+
+
 @dataclass(frozen=True)
 class Scene:
     """Truth rasters: ``texture`` (rows, cols, 3) uint8 on ``texture_grid``; heights on ``dsm_grid``."""
@@ -89,6 +93,13 @@ class Scene:
     dsm: np.ndarray
     dtm: np.ndarray
     dsm_grid: Grid
+
+    @property
+    def coarse(self) -> np.ndarray:
+        """:func:`max_heights` of the DSM, computed once."""
+        if "_coarse" not in self.__dict__:
+            object.__setattr__(self, "_coarse", max_heights(self.dsm, COARSE_BLOCK))
+        return self.__dict__["_coarse"]
 
 
 # ----------------------------------------------------------------------------------- scene
@@ -208,9 +219,9 @@ def _texture(grid: Grid, e, n, roads, boxes, trees, rng) -> np.ndarray:
     palette = np.array([(95, 130, 60), (140, 150, 70), (180, 160, 90), (120, 100, 70), (80, 115, 55),
                         (160, 140, 100), (105, 140, 85)], np.float32)
     colour = palette[rng.integers(len(palette), size=40)][label]
-    angle = rng.uniform(0, np.pi, 40)[label]
-    period = rng.uniform(0.8, 3.0, 40)[label]
-    rows_pattern = np.sin(2 * np.pi * (ee * np.cos(angle) + nn * np.sin(angle)) / period)
+    angle = rng.uniform(0, np.pi, 40).astype(np.float32)[label]
+    period = rng.uniform(0.8, 3.0, 40).astype(np.float32)[label]
+    rows_pattern = np.sin(np.float32(2 * np.pi) * (ee * np.cos(angle) + nn * np.sin(angle)) / period)
     img = colour * (1 + 0.12 * rows_pattern[..., None])
     for cell, amp in [(2, 0.10), (12, 0.10), (60, 0.12), (400, 0.15)]:
         img *= 1 + amp * _smooth_noise((rows, cols), cell, rng)[..., None]
@@ -303,13 +314,16 @@ def _bilinear(grid: np.ndarray, fr: float, fc: float) -> float:
 
 
 @njit(parallel=True, cache=True)
-def _ray_cast(dirs_c, R, C, dsm, dsm_geo, zmax, texture, tex_geo, out):
+def _ray_cast(dirs_c, R, C, dsm, dsm_geo, coarse, block, zmax, texture, tex_geo, out):
     """Intersect each pixel's ray with the DSM and sample the texture there.
 
-    ``dirs_c`` (3, P) camera-frame rays; ``*_geo`` = (left, top, res); ``out`` (P, 3) float32.
+    ``dirs_c`` (3, P) camera-frame rays; ``*_geo`` = (left, top, res); ``coarse`` holds, per
+    ``block`` × ``block`` DSM cells, the highest surface within one block around it, so that the
+    march can leap wherever the ray is above it; ``out`` (P, 3) float32.
     """
     n = dirs_c.shape[1]
     left, top, res = dsm_geo
+    reach = block * res
     for i in prange(n):
         d0 = R[0, 0] * dirs_c[0, i] + R[0, 1] * dirs_c[1, i] + R[0, 2] * dirs_c[2, i]
         d1 = R[1, 0] * dirs_c[0, i] + R[1, 1] * dirs_c[1, i] + R[1, 2] * dirs_c[2, i]
@@ -317,13 +331,19 @@ def _ray_cast(dirs_c, R, C, dsm, dsm_geo, zmax, texture, tex_geo, out):
         if d2 >= -1e-6:
             out[i, :] = 0.0
             continue
+        horizontal = max(np.hypot(d0, d1), 1e-9)
         t = max((C[2] - zmax) / -d2, 0.0)
-        step = min(res / max(np.hypot(d0, d1), 1e-9), 1.0 / -d2)
+        step = min(res / horizontal, 1.0 / -d2)
         t_prev = t
         for _ in range(100000):
-            z = C[2] + t * d2
-            h = _bilinear(dsm, (top - (C[1] + t * d1)) / res - 0.5, (C[0] + t * d0 - left) / res - 0.5)
-            if z <= h:
+            e, nn, z = C[0] + t * d0, C[1] + t * d1, C[2] + t * d2
+            br = min(max(int((top - nn) / reach), 0), coarse.shape[0] - 1)
+            bc = min(max(int((e - left) / reach), 0), coarse.shape[1] - 1)
+            if z > coarse[br, bc]:            # nothing within reach rises above the ray: leap
+                t_prev = t
+                t += max(min(reach / horizontal, (z - coarse[br, bc]) / -d2), 1e-3)
+                continue
+            if z <= _bilinear(dsm, (top - nn) / res - 0.5, (e - left) / res - 0.5):
                 break
             t_prev = t
             t += step
@@ -343,6 +363,15 @@ def _ray_cast(dirs_c, R, C, dsm, dsm_geo, zmax, texture, tex_geo, out):
             out[i, b] = _bilinear(texture[:, :, b], fr, fc)
 
 
+def max_heights(dsm: np.ndarray, block: int) -> np.ndarray:
+    """Per ``block`` × ``block`` cells, the highest height within one block around (dilated)."""
+    rows, cols = -(-dsm.shape[0] // block), -(-dsm.shape[1] // block)
+    padded = np.full((rows * block, cols * block), -np.inf, np.float32)
+    padded[: dsm.shape[0], : dsm.shape[1]] = dsm
+    blocks = padded.reshape(rows, block, cols, block).max(axis=(1, 3))
+    return cv2.dilate(blocks, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) + 0.01
+
+
 def render(scene: Scene, camera: Camera, pose: Pose, gain: float, vignette: float,
            noise_dn: float, rng, dirs_c: np.ndarray | None = None) -> np.ndarray:
     """Ray-cast one photo, (height, width, 3) uint8, with exposure ``gain``, vignetting and noise."""
@@ -350,14 +379,14 @@ def render(scene: Scene, camera: Camera, pose: Pose, gain: float, vignette: floa
         dirs_c = pixel_rays(camera)
     out = np.empty((dirs_c.shape[1], 3), np.float32)
     geo = lambda g: np.array([g.left, g.top, g.res])  # noqa: E731
-    _ray_cast(dirs_c, pose.R_wc, pose.C, scene.dsm, geo(scene.dsm_grid), float(scene.dsm.max()) + 0.5,
-              scene.texture, geo(scene.texture_grid), out)
+    _ray_cast(dirs_c, pose.R_wc, pose.C, scene.dsm, geo(scene.dsm_grid), scene.coarse, COARSE_BLOCK,
+              float(scene.dsm.max()) + 0.5, scene.texture, geo(scene.texture_grid), out)
     img = out.reshape(camera.height, camera.width, 3)
     jj, ii = np.meshgrid(np.linspace(-1, 1, camera.width), np.linspace(-1, 1, camera.height))
     falloff = 1 - vignette * (jj**2 + ii**2) / 2
     img = img * (gain * falloff)[..., None]
     img = cv2.GaussianBlur(img, (0, 0), 0.6)
-    img += rng.normal(0, noise_dn, img.shape).astype(np.float32)
+    img += noise_dn * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
