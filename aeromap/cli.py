@@ -69,6 +69,9 @@ def main(verbose: bool) -> None:
     """aeromap: aerial mapping and observation with drones."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s",
                         handlers=[RichHandler(console=console, show_path=False)])
+    import cv2
+
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # aeromap names bad files itself
 
 
 @main.command()

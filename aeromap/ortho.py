@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import rasterio
 from numba import njit, prange
 
 from aeromap.camera import Camera, Pose, distort
@@ -25,6 +26,9 @@ from aeromap.rasters import CogWriter, Grid, atomic_path, open_rgba
 from aeromap.terrain import Terrain, height_at
 
 log = logging.getLogger(__name__)
+
+#: GDAL's block cache while writing mosaics, MB (its default, 5 % of RAM, grows with the mosaic).
+GDAL_CACHE_MB = 256
 
 #: Rays more than this far off nadir are not mapped (oblique photos' horizons).
 MAX_OFF_NADIR_TAN = 1.5
@@ -297,7 +301,7 @@ def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: fl
     feather_tan = 2 * feather_px * grid.res / max(mean_height, 1.0)
     windows = list(grid.windows(block))
     filled = 0
-    with CogWriter(path, grid) as writer:
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
         for i, window in enumerate(windows):
             rgba = mosaic_window(frames, boxes, grid.window_grid(window), terrain, cache, feather_tan)
             if rgba is not None:

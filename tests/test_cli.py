@@ -73,3 +73,21 @@ def test_demo_runs_and_reports_its_distance_from_the_truth(runner, tmp_path):
     assert result.exit_code == 0, result.output
     assert "distance from the truth: RMSE" in result.stdout
     assert (tmp_path / "demo" / "map" / "orthophoto.tif").exists()
+
+
+def test_a_dem_that_misses_the_photos_or_lacks_a_crs(runner, small_survey, tmp_path):
+    import numpy as np
+    import rasterio
+    from rasterio.transform import from_origin
+
+    profile = dict(driver="GTiff", width=10, height=10, count=1, dtype="float32")
+    with rasterio.open(tmp_path / "far.tif", "w", crs="EPSG:32632", transform=from_origin(100000, 100000, 1, 1),
+                       **profile) as dst:
+        dst.write(np.full((1, 10, 10), 420, np.float32))
+    with rasterio.open(tmp_path / "nocrs.tif", "w", transform=from_origin(0, 10, 1, 1), **profile) as dst:
+        dst.write(np.zeros((1, 10, 10), np.float32))
+    images = str(small_survey / "images")
+    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "a"), "--dem", str(tmp_path / "far.tif")])
+    assert result.exit_code == 1 and "does not cover the photos" in result.stderr
+    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "b"), "--dem", str(tmp_path / "nocrs.tif")])
+    assert result.exit_code == 1 and "nocrs.tif: the DEM has no CRS" in result.stderr

@@ -139,3 +139,23 @@ def test_brighton_quick_map_overlaps_nodeodm(tmp_path):
     offsets = measure_offsets(tmp_path / "orthophoto.tif", reference, res=0.5, block=32)
     print(f"Brighton quick vs NodeODM: {offsets.to_dict()}")
     assert offsets.rmse_m < 5.0      # GPS/IMU tags only: metres, not tens of metres
+
+
+@pytest.mark.slow
+def test_memory_does_not_grow_with_the_mosaic(small_survey, tmp_path):
+    """16× the output pixels, the same peak memory (each run in a fresh process)."""
+    import subprocess
+    import sys
+
+    reports = {}
+    for res in (0.04, 0.01):
+        out = tmp_path / str(res)
+        subprocess.run([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
+                        str(small_survey / "images"), "-o", str(out), "--resolution", str(res), "--quiet"],
+                       check=True, capture_output=True)
+        reports[res] = json.loads((out / "report.json").read_text())["stages"]["ortho"]
+    raw_growth_mb = (reports[0.01]["pixels"] - reports[0.04]["pixels"]) * 4 / 1e6
+    growth_mb = reports[0.01]["peak_mb"] - reports[0.04]["peak_mb"]
+    print(f"mosaic {raw_growth_mb:.0f} MB larger, peak memory {growth_mb:+.0f} MB")
+    assert raw_growth_mb > 300
+    assert growth_mb < 0.2 * raw_growth_mb
