@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import logging
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -178,14 +178,15 @@ def seen_bounds(frame: Frame, terrain: Terrain) -> tuple[float, float, float, fl
     """
     box = footprint(frame, *terrain.z_range)
     g = terrain.grid
-    c0, c1 = max(int((box[0] - g.left) // g.res), 0), min(int(np.ceil((box[2] - g.left) / g.res)), g.shape[1])
-    r0, r1 = max(int((g.top - box[3]) // g.res), 0), min(int(np.ceil((g.top - box[1]) / g.res)), g.shape[0])
-    if r1 - r0 < 3 or c1 - c0 < 3:      # a plane or a DEM coarser than the photo: the footprint
-        return box if r1 > r0 and c1 > c0 else None
-    e = g.left + (np.arange(c0, c1) + 0.5) * g.res
-    n = g.top - (np.arange(r0, r1) + 0.5) * g.res
+    cells = g.slices(box)
+    if cells is None:
+        return None
+    rows, cols = cells
+    if rows.stop - rows.start < 3 or cols.stop - cols.start < 3:   # a plane, or a DEM coarser
+        return box                                                 # than the photo: the footprint
+    e, n = g.part(rows, cols).centres()
     ee, nn = np.meshgrid(e, n)
-    zz = terrain.heights[r0:r1, c0:c1]
+    zz = terrain.heights[cells]
     ok = np.isfinite(zz)
     ji = frame.camera.project(np.vstack([ee[ok], nn[ok], zz[ok]]), frame.pose)
     inside = (ji[0] >= -g.res) & (ji[0] <= frame.camera.width) & (ji[1] >= -1) & (ji[1] <= frame.camera.height)
@@ -239,25 +240,17 @@ def reduction_for(res: float, gsd: float) -> int:
     return factor
 
 
-def _overlap(sub: Grid, box) -> tuple[slice, slice] | None:
-    """Row and column slices of the window ``sub`` inside the bounds ``box`` (w, s, e, n)."""
-    w, s, e, n = sub.bounds
-    c0, c1 = int(max(0, (box[0] - w) // sub.res)), int(min(sub.shape[1], np.ceil((box[2] - w) / sub.res)))
-    r0, r1 = int(max(0, (n - box[3]) // sub.res)), int(min(sub.shape[0], np.ceil((n - box[1]) / sub.res)))
-    return (slice(r0, r1), slice(c0, c1)) if r1 > r0 and c1 > c0 else None
-
-
-def mosaic_window(frames: list[Frame], boxes: np.ndarray, sub: Grid, terrain: Terrain,
+def mosaic_window(frames: list[Frame], boxes: list[tuple], sub: Grid, terrain: Terrain,
                   cache: PhotoCache, feather_tan: float) -> np.ndarray | None:
     """Mosaic one output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it.
 
-    ``boxes`` (len(frames), 4) are the frames' footprint bounds. Each photo is projected only
-    over the part of the window its footprint covers.
+    ``boxes`` are the frames' :func:`seen_bounds`. Each photo is projected only over the part of
+    the window it sees.
     """
     best = np.full(sub.shape, np.inf, np.float32)
     candidates = []
     for frame, box in zip(frames, boxes):
-        part = _overlap(sub, box)
+        part = sub.slices(box)
         if part is None:
             continue
         cam = frame.camera.scaled(1 / cache.reduction)
@@ -295,9 +288,10 @@ def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: fl
     Returns counts for the report.
     """
     cache = PhotoCache(reduction_for(grid.res, gsd), cache_mb)
-    z_min, z_max = terrain.z_range
-    boxes = np.array([footprint(f, z_min, z_max) for f in frames])
-    mean_height = float(np.median([f.pose.C[2] for f in frames])) - z_min
+    seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
+    unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
+    frames, boxes = [f for f, _ in seen], [b for _, b in seen]
+    mean_height = float(np.median([f.pose.C[2] for f in frames])) - terrain.z_range[0]
     feather_tan = 2 * feather_px * grid.res / max(mean_height, 1.0)
     windows = list(grid.windows(block))
     filled = 0
@@ -309,9 +303,10 @@ def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: fl
                 writer.write(window, rgba)
             if progress:
                 progress(i + 1, len(windows))
+    unusable = {**cache.failed, **{name: "sees none of the terrain" for name in unseen}}
     return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]),
             "pixels_filled": filled, "decode_reduction": cache.reduction,
-            "undecodable": [{"image": k, "reason": v} for k, v in cache.failed.items()]}
+            "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
 
 
 def ortho_photo(frame: Frame, terrain: Terrain, res: float, path, block: int = 2048,

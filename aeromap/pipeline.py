@@ -18,7 +18,7 @@ from pyproj import CRS
 from aeromap.camera import Pose, load_cameras, save_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import grid_convergence, lla_to_world, site_crs, ypr_to_R_wc
-from aeromap.ortho import Frame, footprint, orthomosaic
+from aeromap.ortho import Frame, orthomosaic, seen_bounds
 from aeromap.photos import Photo, Rejected, scan
 from aeromap.project import Project
 from aeromap.rasters import Grid, write_heights
@@ -181,10 +181,10 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
     with project.stage("ortho") as info:
         info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
                                 config.block, tick("ortho"), config.cache_mb))
-        undecodable = {item["image"] for item in info["undecodable"]}
-        rejected += [Rejected(item["image"], item["reason"]) for item in info["undecodable"]]
+        unusable = {item["image"] for item in info["unusable"]}
+        rejected += [Rejected(item["image"], item["reason"]) for item in info["unusable"]]
 
-    used = [f for f in frames if f.name not in undecodable]
+    used = [f for f in frames if f.name not in unusable]
     epsg = f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.to_wkt()
     save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in used])
     return project.write_report({
@@ -202,14 +202,12 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
 
 
 def output_grid(frames: list[Frame], terrain: Terrain, resolution: float | None) -> tuple[Grid, float]:
-    """The mosaic's grid (footprints where the terrain is known) and the photos' median GSD (m)."""
-    z = float(np.nanmedian(terrain.heights))
-    boxes = np.array([footprint(f, z, z) for f in frames])
-    tw, ts, te, tn = terrain.data_bounds
-    bounds = (max(boxes[:, 0].min(), tw), max(boxes[:, 1].min(), ts),
-              min(boxes[:, 2].max(), te), min(boxes[:, 3].max(), tn))
-    if bounds[0] >= bounds[2] or bounds[1] >= bounds[3]:
+    """The mosaic's grid (the terrain the photos see) and the photos' median GSD (m)."""
+    boxes = np.array([b for f in frames if (b := seen_bounds(f, terrain)) is not None]).reshape(-1, 4)
+    if not len(boxes):
         raise InputError("the terrain does not cover the photos (check the DEM's extent and CRS)")
+    bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
+    z = float(np.nanmedian(terrain.heights))
     gsd = float(np.median([(f.pose.C[2] - z) / f.camera.fx for f in frames]))
     if gsd <= 0:
         raise InputError(f"the cameras are not above the terrain (terrain at {z:.1f} m)")

@@ -57,6 +57,15 @@ class Grid:
             self.res, (int(window.height), int(window.width)),
         )
 
+    def slices(self, bounds: tuple[float, float, float, float]) -> tuple[slice, slice] | None:
+        """Row and column slices of the pixels overlapping ``bounds`` (w, s, e, n), or None."""
+        w, s, e, n = bounds
+        c0 = max(int((w - self.left) // self.res), 0)
+        c1 = min(int(np.ceil((e - self.left) / self.res)), self.shape[1])
+        r0 = max(int((self.top - n) // self.res), 0)
+        r1 = min(int(np.ceil((self.top - s) / self.res)), self.shape[0])
+        return (slice(r0, r1), slice(c0, c1)) if r1 > r0 and c1 > c0 else None
+
     def part(self, rows: slice, cols: slice) -> "Grid":
         """The sub-grid of the given row and column slices."""
         return self.window_grid(Window(cols.start, rows.start, cols.stop - cols.start, rows.stop - rows.start))

@@ -68,15 +68,6 @@ class Terrain:
     def z_range(self) -> tuple[float, float]:
         return float(np.nanmin(self.heights)), float(np.nanmax(self.heights))
 
-    @property
-    def data_bounds(self) -> tuple[float, float, float, float]:
-        """Bounds (w, s, e, n) of the cells holding heights."""
-        rows = np.flatnonzero(np.isfinite(self.heights).any(axis=1))
-        cols = np.flatnonzero(np.isfinite(self.heights).any(axis=0))
-        g = self.grid
-        return (g.left + cols[0] * g.res, g.top - (rows[-1] + 1) * g.res,
-                g.left + (cols[-1] + 1) * g.res, g.top - rows[0] * g.res)
-
     def sample(self, grid: Grid) -> np.ndarray:
         """Heights at the pixel centres of ``grid``: (rows, cols) float32, NaN where unknown."""
         e, n = grid.centres()
