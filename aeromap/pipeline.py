@@ -16,7 +16,7 @@ import numpy as np
 from pyproj import CRS
 
 from aeromap.camera import Pose, load_cameras, save_cameras
-from aeromap.errors import InputError
+from aeromap.errors import AeromapError, InputError
 from aeromap.geodesy import grid_convergence, lla_to_world, site_crs, ypr_to_R_wc
 from aeromap.ortho import Frame, orthomosaic, seen_bounds
 from aeromap.photos import Photo, Rejected, scan
@@ -147,9 +147,20 @@ def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height:
 
 
 def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress | None = None) -> dict:
-    """Map the photos in ``photos_dir`` into the folder ``out``; returns the report (also written)."""
+    """Map the photos in ``photos_dir`` into the folder ``out``; returns the report (also written).
+
+    If a stage fails, ``report.json`` still records the error and the stages that ran.
+    """
     config.check()
     project = Project(out)
+    try:
+        return _run_stages(project, photos_dir, config, progress)
+    except AeromapError as exc:
+        project.write_report({"error": str(exc)})
+        raise
+
+
+def _run_stages(project: Project, photos_dir, config: MapConfig, progress: Progress | None) -> dict:
     tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
 
     with project.stage("photos") as info:

@@ -121,6 +121,20 @@ def test_clear_errors_for_unusable_input(small_survey, tmp_path):
         run_map(tmp_path / "empty", tmp_path / "out")
     with pytest.raises(InputError, match="DEM file not found"):
         run_map(small_survey / "images", tmp_path / "out", MapConfig(dem=tmp_path / "missing.tif"))
+    with pytest.raises(InputError, match="--resolution must be positive"):
+        run_map(small_survey / "images", tmp_path / "out", MapConfig(resolution=-1.0))
+
+
+def test_a_failed_run_leaves_a_report(small_survey, tmp_path):
+    far = tmp_path / "far.tif"
+    from aeromap.rasters import Grid, write_heights
+    grid = Grid.covering("EPSG:32632", (100000, 100000, 100100, 100100), 10.0)
+    write_heights(far, np.full(grid.shape, 420.0), grid)
+    with pytest.raises(InputError, match="does not cover"):
+        run_map(small_survey / "images", tmp_path / "out", MapConfig(dem=far))
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert "does not cover" in report["error"]
+    assert report["stages"]["photos"]["read"] == 8 and "terrain" in report["stages"]
 
 
 @pytest.mark.needs_shared_data
