@@ -165,6 +165,61 @@ def _summarise(report: dict, out: Path) -> None:
 
 
 @main.command()
+@click.argument("area", type=click.Path(path_type=Path))
+@click.option("-o", "--out", type=click.Path(path_type=Path), required=True,
+              help="Output stem: writes OUT.geojson, OUT.kml, OUT.csv (+ OUT_flightN.csv).")
+@click.option("--camera", help="A known camera model, e.g. FC300S, FC6310, L1D-20C, M3E.")
+@click.option("--sensor", type=float, help="Sensor width, mm (instead of --camera).")
+@click.option("--focal", type=float, help="Focal length, mm (instead of --camera).")
+@click.option("--image", help="Image size WxH in pixels, e.g. 4000x3000 (instead of --camera).")
+@click.option("--altitude", type=float, help="Height above ground, m.")
+@click.option("--gsd", type=float, help="Ground sample distance, cm (instead of --altitude).")
+@click.option("--front", default=0.8, show_default=True, help="Front overlap.")
+@click.option("--side", default=0.7, show_default=True, help="Side overlap.")
+@click.option("--speed", default=8.0, show_default=True, help="Flight speed, m/s.")
+@click.option("--battery", default=20.0, show_default=True, help="Minutes of flight per battery.")
+@click.option("--reserve", default=0.25, show_default=True, help="Fraction of each battery kept in reserve.")
+@friendly_errors
+def plan(area: Path, out: Path, camera, sensor, focal, image, altitude, gsd, front, side, speed,
+         battery, reserve) -> None:
+    """Plan a lawnmower survey of the polygon(s) in AREA (GeoJSON, lon/lat).
+
+    \b
+    Example:  aeromap plan field.geojson --camera FC300S --gsd 2 -o field_plan
+    """
+    from aeromap.errors import InputError
+    from aeromap.plan import CameraSpec, PlanSpec, plan_survey, read_area, write_plan
+
+    if camera:
+        cam = CameraSpec.from_model(camera)
+    elif sensor and focal and image:
+        try:
+            width, height = (int(v) for v in image.lower().split("x"))
+        except ValueError:
+            raise InputError(f"--image should be WIDTHxHEIGHT in pixels, got {image!r}") from None
+        cam = CameraSpec(sensor, focal, width, height)
+    else:
+        raise InputError("give --camera MODEL, or --sensor, --focal and --image")
+    if (altitude is None) == (gsd is None):
+        raise InputError("give either --altitude METRES or --gsd CM")
+    height = altitude if altitude is not None else cam.altitude_for(gsd / 100)
+    result = plan_survey(read_area(area), cam, PlanSpec(height, front, side, speed, battery, reserve))
+    paths = write_plan(result, out)
+    summary = result.summary()
+    click.echo(f"GSD {summary['gsd_cm']:.2f} cm at {summary['altitude_m']:.1f} m; footprint "
+               f"{summary['footprint_m'][0]:.1f} x {summary['footprint_m'][1]:.1f} m")
+    click.echo(f"lines every {summary['line_spacing_m']:.1f} m, a photo every {summary['photo_spacing_m']:.1f} m "
+               f"({summary['photo_interval_s']:.1f} s at {speed:g} m/s)")
+    click.echo(f"{summary['lines']} lines, {summary['photos']} photos, {summary['distance_m'] / 1000:.2f} km, "
+               f"{summary['flight_time_min']:.1f} min in {len(summary['flights'])} flight(s):")
+    for i, flight in enumerate(summary["flights"], start=1):
+        click.echo(f"  flight {i}: {flight['lines']} lines, {flight['photos']} photos, {flight['minutes']:.1f} min")
+    for warning in summary["warnings"]:
+        click.echo(f"warning: {warning}")
+    click.echo("wrote " + ", ".join(str(p) for p in paths))
+
+
+@main.command()
 @click.argument("out", type=click.Path(path_type=Path), default="aeromap-demo")
 @click.option("--seed", default=0, show_default=True)
 @friendly_errors
