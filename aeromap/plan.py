@@ -303,6 +303,15 @@ def true_heading(plan: Plan, line: FlightLine) -> float:
     return (line.heading - grid_convergence(plan.crs, lat, lon)) % 360.0
 
 
+def photo_stations(plan: Plan) -> np.ndarray:
+    """Every photo as (lat, lon, true heading), in flying order: (N, 3)."""
+    rows = []
+    for line in plan.lines:
+        lonlat = _lonlat(plan, line.photos)
+        rows.append(np.column_stack([lonlat[:, 1], lonlat[:, 0], np.full(len(lonlat), true_heading(plan, line))]))
+    return np.vstack(rows)
+
+
 def waypoints(plan: Plan, flight: list[int]) -> list[dict]:
     """Two waypoints per line (start: shoot every ``photo_spacing`` metres; end: stop)."""
     rows = []

@@ -268,34 +268,39 @@ class Shot:
     tag_attitude: tuple[float, float, float]
 
 
-def plan_shots(spec: SurveySpec, crs, centre_en: np.ndarray, takeoff_z: float, rng) -> list[Shot]:
-    """A lawnmower flight centred on ``centre_en``: lines south → north, then back, east-ward."""
+def lawnmower(spec: SurveySpec, centre_en: np.ndarray) -> np.ndarray:
+    """Photo stations (N, 3): E, N and true heading of a flight centred on ``centre_en``, lines
+    south → north, then back, stepping east."""
     across, along = spec.footprint
     line_spacing = across * (1 - spec.side_overlap)
     photo_spacing = along * (1 - spec.front_overlap)
-    start = datetime(2026, 6, 1, 10, 0, 0)
-    shots = []
+    stations = []
     for line in range(spec.lines):
         e = centre_en[0] + (line - (spec.lines - 1) / 2) * line_spacing
         offsets = (np.arange(spec.photos_per_line) - (spec.photos_per_line - 1) / 2) * photo_spacing
         heading = 0.0 if line % 2 == 0 else 180.0
-        if line % 2:
-            offsets = offsets[::-1]
-        for off in offsets:
-            index = len(shots)
-            true_c = np.array([e, centre_en[1] + off, takeoff_z + spec.altitude]) + rng.normal(0, [0.5, 0.5, 0.3])
-            lat, lon, _ = world_to_lla(crs, true_c[:, None])
-            gamma = grid_convergence(crs, float(lat[0]), float(lon[0]))
-            attitude = (heading + rng.normal(0, 2.0), -90.0 + rng.normal(0, 1.0), rng.normal(0, 1.0))
-            pose = Pose(true_c, ypr_to_R_wc(*attitude, convergence=gamma))
-            tag_c = true_c + rng.normal(0, spec.gps_sigma, 3)
-            tag_lat, tag_lon, _ = world_to_lla(crs, tag_c[:, None])
-            tag_att = tuple(float(a + rng.normal(0, spec.angle_sigma)) for a in attitude)
-            shots.append(Shot(
-                f"SIM_{index + 1:04d}.JPG", start + timedelta(seconds=3 * index), pose,
-                tuple(float(a) for a in attitude), float(tag_lat[0]), float(tag_lon[0]), float(tag_c[2]),
-                float(true_c[2] - takeoff_z + rng.normal(0, spec.baro_sigma)), tag_att,
-            ))
+        stations += [(e, centre_en[1] + off, heading) for off in (offsets[::-1] if line % 2 else offsets)]
+    return np.array(stations)
+
+
+def plan_shots(spec: SurveySpec, crs, stations: np.ndarray, takeoff_z: float, rng) -> list[Shot]:
+    """Photos at ``stations`` (N, 3: E, N, true heading) with flight jitter and tag noise."""
+    start = datetime(2026, 6, 1, 10, 0, 0)
+    shots = []
+    for index, (e, n, heading) in enumerate(stations):
+        true_c = np.array([e, n, takeoff_z + spec.altitude]) + rng.normal(0, [0.5, 0.5, 0.3])
+        lat, lon, _ = world_to_lla(crs, true_c[:, None])
+        gamma = grid_convergence(crs, float(lat[0]), float(lon[0]))
+        attitude = (heading + rng.normal(0, 2.0), -90.0 + rng.normal(0, 1.0), rng.normal(0, 1.0))
+        pose = Pose(true_c, ypr_to_R_wc(*attitude, convergence=gamma))
+        tag_c = true_c + rng.normal(0, spec.gps_sigma, 3)
+        tag_lat, tag_lon, _ = world_to_lla(crs, tag_c[:, None])
+        tag_att = tuple(float(a + rng.normal(0, spec.angle_sigma)) for a in attitude)
+        shots.append(Shot(
+            f"SIM_{index + 1:04d}.JPG", start + timedelta(seconds=3 * index), pose,
+            tuple(float(a) for a in attitude), float(tag_lat[0]), float(tag_lon[0]), float(tag_c[2]),
+            float(true_c[2] - takeoff_z + rng.normal(0, spec.baro_sigma)), tag_att,
+        ))
     return shots
 
 
@@ -435,22 +440,30 @@ def write_photo(path: Path, image: np.ndarray, shot: Shot, spec: SurveySpec) -> 
     Image.fromarray(image).save(path, "JPEG", quality=92, exif=exif, xmp=_xmp(shot))
 
 
-def simulate(out, spec: SurveySpec = SurveySpec(),
-             progress: Callable[[int, int], None] | None = None) -> dict:
-    """Render the survey into ``out`` (images/ and truth/); returns a summary dict."""
+def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int], None] | None = None,
+             stations_lla: np.ndarray | None = None) -> dict:
+    """Render the survey into ``out`` (images/ and truth/); returns a summary dict.
+
+    ``stations_lla`` (N, 3: lat, lon, true heading), e.g. from a flight plan, replaces the
+    spec's own lawnmower (``lat``, ``lon``, ``lines``, ``photos_per_line`` are then unused).
+    """
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(spec.seed + 1)
-    crs = utm_crs(spec.lat, spec.lon)
-    centre = lla_to_world(crs, spec.lat, spec.lon, 0.0)[:2, 0]
-    across, along = spec.footprint
-    half_e = ((spec.lines - 1) * across * (1 - spec.side_overlap) + across) / 2 + spec.margin
-    half_n = ((spec.photos_per_line - 1) * along * (1 - spec.front_overlap) + along) / 2 + spec.margin
-    bounds = (centre[0] - half_e, centre[1] - half_n, centre[0] + half_e, centre[1] + half_n)
+    if stations_lla is None:
+        crs = utm_crs(spec.lat, spec.lon)
+        stations = lawnmower(spec, lla_to_world(crs, spec.lat, spec.lon, 0.0)[:2, 0])
+    else:
+        crs = utm_crs(float(np.mean(stations_lla[:, 0])), float(np.mean(stations_lla[:, 1])))
+        en = lla_to_world(crs, stations_lla[:, 0], stations_lla[:, 1], 0.0)[:2].T
+        stations = np.column_stack([en, stations_lla[:, 2]])
+    reach = max(spec.footprint) * 0.75 + spec.margin            # half a diagonal, and the margin
+    bounds = (stations[:, 0].min() - reach, stations[:, 1].min() - reach,
+              stations[:, 0].max() + reach, stations[:, 1].max() + reach)
     scene = make_scene(spec, bounds, crs)
-    takeoff_z = float(_sample_heights(scene, centre[0], bounds[1] + spec.margin))
-    shots = plan_shots(spec, crs, centre, takeoff_z, rng)
+    takeoff_z = float(_sample_heights(scene, stations[0, 0], stations[0, 1]))
+    shots = plan_shots(spec, crs, stations, takeoff_z, rng)
     camera = spec.camera
     dirs = pixel_rays(camera)
     for i, shot in enumerate(shots):
