@@ -220,6 +220,34 @@ def plan(area: Path, out: Path, camera, sensor, focal, image, altitude, gsd, fro
 
 
 @main.command()
+@click.argument("folder", type=click.Path(path_type=Path))
+@click.option("-o", "--out", type=click.Path(path_type=Path), help="Write footprints and gaps as GeoJSON here.")
+@click.option("--area", type=click.Path(path_type=Path), help="The area that had to be covered (GeoJSON).")
+@click.option("--ground-height", type=float, help="Ground height, m (default: the take-off height).")
+@friendly_errors
+def coverage(folder: Path, out, area, ground_height) -> None:
+    """Check the photos in FOLDER: GSD and overlaps per photo, and the gaps in the coverage.
+
+    \b
+    Example:  aeromap coverage card/DCIM/100MEDIA --area field.geojson -o coverage.geojson
+    """
+    import numpy as np
+
+    from aeromap.coverage import check_coverage, coverage_geojson
+    from aeromap.plan import read_area
+
+    photos, gaps, crs = check_coverage(folder, ground_height, read_area(area) if area else None)
+    front, side = np.array([p.front for p in photos]), np.array([p.side for p in photos])
+    click.echo(f"{len(photos)} photos, GSD {np.median([p.gsd_m for p in photos]) * 100:.2f} cm (median)")
+    click.echo(f"front overlap: median {np.median(front):.0%}, lowest {front.min():.0%}; "
+               f"side overlap: median {np.median(side):.0%}, lowest {side.min():.0%}")
+    click.echo(f"gaps: {len(gaps)}" + (f", {sum(g.area for g in gaps):.0f} m² in all" if gaps else ""))
+    if out:
+        Path(out).write_text(json.dumps(coverage_geojson(photos, gaps, crs)))
+        click.echo(f"wrote {out}")
+
+
+@main.command()
 @click.argument("out", type=click.Path(path_type=Path), default="aeromap-demo")
 @click.option("--seed", default=0, show_default=True)
 @friendly_errors

@@ -54,3 +54,16 @@ def test_geojson(small_survey):
     lon, lat = np.mean(footprints[0]["geometry"]["coordinates"][0], axis=0)
     assert lat == pytest.approx(47.0, abs=0.01) and lon == pytest.approx(9.9, abs=0.01)
     assert all(0.4 < f["properties"]["front_overlap"] < 0.95 for f in footprints)
+
+
+def test_cli(small_survey, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from aeromap.cli import main
+
+    result = CliRunner().invoke(main, ["coverage", str(small_survey / "images"), "-o", str(tmp_path / "c.geojson")])
+    assert result.exit_code == 0, result.output
+    assert "8 photos, GSD 8.3" in result.stdout and "gaps: 0" in result.stdout
+    assert len(json.loads((tmp_path / "c.geojson").read_text())["features"]) == 8
