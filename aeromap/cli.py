@@ -106,6 +106,42 @@ def photos(folder: Path, as_json: bool) -> None:
         console.print(f"[yellow]skipped[/] {r.image}: {r.reason}")
 
 
+@main.command("sort")
+@click.argument("src", type=click.Path(path_type=Path))
+@click.option("-o", "--out", "dest", type=click.Path(path_type=Path), required=True,
+              help="Output folder (DEST).")
+@click.option("--plots", type=click.Path(path_type=Path),
+              help='Plots: GeoJSON polygons or points (property "name"), or a CSV name,lat,lon.')
+@click.option("--gap", "gap_s", type=float, default=600.0, show_default=True,
+              help="Seconds without a photo that start a new flight.")
+@click.option("--move", is_flag=True, help="Move the photos instead of copying them.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@friendly_errors
+def sort_command(src: Path, dest: Path, plots: Path | None, gap_s: float, move: bool, quiet: bool) -> None:
+    """Sort the photos under SRC into flights (time gaps) and plots (location), RGB and thermal apart.
+
+    \b
+    Writes DEST/<date>_flight<n>_<plot>/{rgb,thermal}/PHOTO and DEST/manifest.csv (+ manifest.json).
+    Never overwrites; content already in DEST is not copied again, so a re-run copies nothing new.
+    Example:  aeromap sort /media/card/DCIM -o survey_2024 --plots fields.geojson
+    """
+    from collections import Counter
+
+    from aeromap.sort import sort_photos
+
+    with StageProgress(not quiet) as bars:
+        placements = sort_photos(src, dest, plots=plots, gap_s=gap_s, move=move,
+                                 progress=lambda i, n: bars("sort", i, n))
+    for group, n in sorted(Counter(p.group for p in placements if p.destination).items()):
+        click.echo(f"{group}: {n} photos")
+    actions = Counter(p.action for p in placements)
+    click.echo(", ".join(f"{n} {action}" for action, n in sorted(actions.items()))
+               + f"; manifest: {dest / 'manifest.csv'}")
+    for p in placements:
+        if p.action == "skipped":
+            console.print(f"[yellow]skipped[/] {p.source}: {p.reason}")
+
+
 @main.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--seed", default=0, show_default=True, help="Random seed (same seed, same survey).")

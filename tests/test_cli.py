@@ -91,3 +91,15 @@ def test_a_dem_that_misses_the_photos_or_lacks_a_crs(runner, small_survey, tmp_p
     assert result.exit_code == 1 and "does not cover the photos" in result.stderr
     result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "b"), "--dem", str(tmp_path / "nocrs.tif")])
     assert result.exit_code == 1 and "nocrs.tif: the DEM has no CRS" in result.stderr
+
+
+def test_sort_copies_then_keeps(runner, small_survey, tmp_path):
+    dest = tmp_path / "sorted"
+    result = runner.invoke(main, ["sort", str(small_survey / "images"), "-o", str(dest), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "2026-06-01_flight1_plot1: 8 photos" in result.stdout and "8 copied" in result.stdout
+    assert len(list(dest.glob("*/rgb/SIM_*.JPG"))) == 8 and (dest / "manifest.csv").exists()
+    again = runner.invoke(main, ["sort", str(small_survey / "images"), "-o", str(dest), "--quiet"])
+    assert again.exit_code == 0 and "8 kept" in again.stdout
+    missing = runner.invoke(main, ["sort", str(tmp_path / "nope"), "-o", str(dest)])
+    assert missing.exit_code == 1 and "nope" in missing.stderr
