@@ -1,0 +1,481 @@
+"""Change detection between orthophotos of the same area on different dates.
+
+Steps (the surveillance seed, after Celik 2009): bring the rasters onto one grid over their
+common area (rasterio ``WarpedVRT``), measure and remove the residual shift (phase correlation),
+match each later image's histograms to the first, take a difference image, project each pixel's
+h × h neighbourhood onto the principal components of the difference blocks, cluster with k-means
+(the change class is the cluster with the highest mean difference), then opening, closing and a
+minimum area.
+
+Two difference images (``Method``):
+
+* ``celik`` — the published one: grey levels, histogram equalisation and a 5 × 5 Gaussian blur,
+  absolute difference;
+* ``multiscale`` (default) — colour and texture: the CIE Lab distance after histogram matching
+  at three scales (σ = 1, 2, 4 px) plus the difference of local contrast, each normalised by its
+  median, then blurred. The same PCA + k-means classifier follows.
+
+Everything runs window by window (with a margin for the filters), so memory does not grow with
+the rasters; PCA and k-means are fitted once on a sample of windows.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rasterio
+from rasterio.enums import Resampling
+from rasterio.errors import NotGeoreferencedWarning
+from rasterio.transform import Affine
+from rasterio.vrt import WarpedVRT
+from rasterio.windows import Window
+from sklearn.cluster import KMeans
+from sklearn.decomposition import PCA
+
+from aeromap.errors import InputError
+from aeromap.rasters import atomic_path
+
+log = logging.getLogger(__name__)
+
+NODATA = 255
+#: pixels of context around each window for the filters
+MARGIN = 32
+#: a stand-in CRS for plain (not georeferenced) images: pixel (col, row) → (col, −row)
+PLAIN_CRS = "EPSG:3857"
+
+
+class Method(str, enum.Enum):
+    CELIK = "celik"
+    MULTISCALE = "multiscale"
+
+
+@dataclass(frozen=True)
+class ChangeConfig:
+    """Options of ``aeromap change``."""
+
+    method: Method = Method.MULTISCALE
+    h: int = 4                  # side of the neighbourhood blocks for PCA
+    k: int = 4                  # k-means clusters; change = the cluster of highest mean difference
+    variance: float = 0.9       # fraction of the variance the principal components keep
+    radius: int = 2             # opening then closing, disc radius in pixels
+    min_area_px: int = 100      # changes smaller than this are dropped
+    block: int = 2048           # window size (bounds memory)
+    sample_windows: int = 4     # windows the PCA and k-means are fitted on
+    coregister: bool = True     # measure and remove a residual shift
+
+
+# ------------------------------------------------------------------------------ alignment
+
+
+@dataclass
+class Stack:
+    """The inputs on one grid: a reader per epoch, the grid's transform/CRS, measured shifts."""
+
+    readers: list[WarpedVRT]
+    transform: Affine
+    crs: object | None           # None for plain images
+    shape: tuple[int, int]
+    shifts_px: list[tuple[float, float]] = field(default_factory=list)
+
+    @property
+    def pixel_area_m2(self) -> float:
+        return abs(self.transform.a * self.transform.e) if self.crs is not None else 1.0
+
+    def read(self, i: int, window: Window) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (rows, cols, 3) uint8 and validity (rows, cols) of epoch ``i`` in ``window``
+        (which may reach beyond the grid: outside is invalid)."""
+        rows, cols = int(window.height), int(window.width)
+        rgb = np.zeros((rows, cols, 3), np.uint8)
+        valid = np.zeros((rows, cols), bool)
+        r0, c0 = max(int(window.row_off), 0), max(int(window.col_off), 0)
+        r1 = min(int(window.row_off) + rows, self.shape[0])
+        c1 = min(int(window.col_off) + cols, self.shape[1])
+        if r1 <= r0 or c1 <= c0:
+            return rgb, valid
+        data = self.readers[i].read(window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
+        bands = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
+        inner = (slice(r0 - int(window.row_off), r1 - int(window.row_off)),
+                 slice(c0 - int(window.col_off), c1 - int(window.col_off)))
+        rgb[inner] = np.moveaxis(bands.filled(0), 0, 2)
+        valid[inner] = ~np.ma.getmaskarray(bands).any(axis=0)
+        return rgb, valid
+
+
+def open_stack(paths: list[Path]) -> Stack:
+    """Open the rasters onto the grid of the first one over their common area."""
+    if len(paths) < 2:
+        raise InputError("change detection needs at least two images")
+    sources = []
+    for path in paths:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", NotGeoreferencedWarning)
+                sources.append(rasterio.open(path))
+        except rasterio.errors.RasterioIOError as exc:
+            raise InputError(f"{path}: cannot read the image ({exc})") from exc
+    georeferenced = [s.crs is not None for s in sources]
+    if any(georeferenced) and not all(georeferenced):
+        names = [p.name for p, g in zip(paths, georeferenced) if not g]
+        raise InputError(f"{', '.join(names)}: not georeferenced, but the other images are")
+    if all(georeferenced):
+        return _georeferenced_stack(paths, sources)
+    rows = min(s.height for s in sources)
+    cols = min(s.width for s in sources)
+    flip = Affine(1, 0, 0, 0, -1, 0)
+    readers = [WarpedVRT(s, src_crs=PLAIN_CRS, src_transform=flip, crs=PLAIN_CRS, transform=flip,
+                         width=cols, height=rows, resampling=Resampling.bilinear) for s in sources]
+    return Stack(readers, flip, None, (rows, cols))
+
+
+def _georeferenced_stack(paths, sources) -> Stack:
+    from rasterio.warp import transform_bounds
+
+    crs = sources[0].crs
+    bounds = [transform_bounds(s.crs, crs, *s.bounds) for s in sources]
+    w, s_, e, n = (max(b[0] for b in bounds), max(b[1] for b in bounds),
+                   min(b[2] for b in bounds), min(b[3] for b in bounds))
+    if w >= e or s_ >= n:
+        raise InputError(f"{', '.join(p.name for p in paths)}: the images do not overlap")
+    res = max(abs(sources[0].res[0]), abs(sources[0].res[1]))
+    cols, rows = int((e - w) / res), int((n - s_) / res)
+    transform = Affine(res, 0, w, 0, -res, n)
+    readers = [WarpedVRT(src, crs=crs, transform=transform, width=cols, height=rows,
+                         resampling=Resampling.bilinear) for src in sources]
+    return Stack(readers, transform, crs, (rows, cols))
+
+
+def coregister(stack: Stack, size: int = 1024) -> None:
+    """Measure each later epoch's residual shift against the first on the central window
+    (phase correlation, sub-pixel) and re-open it shifted so that it lines up."""
+    rows, cols = stack.shape
+    side = min(size, rows, cols)
+    window = Window((cols - side) // 2, (rows - side) // 2, side, side)
+    ref = cv2.cvtColor(stack.read(0, window)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+    hann = cv2.createHanningWindow((side, side), cv2.CV_32F)
+    stack.shifts_px = [(0.0, 0.0)]
+    for i in range(1, len(stack.readers)):
+        img = cv2.cvtColor(stack.read(i, window)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+        (dx, dy), response = cv2.phaseCorrelate(ref, img, hann)
+        if response < 0.05 or max(abs(dx), abs(dy)) > side / 4:
+            dx = dy = 0.0
+        stack.shifts_px.append((float(dx), float(dy)))
+        if abs(dx) > 0.05 or abs(dy) > 0.05:
+            old = stack.readers[i]
+            stack.readers[i] = WarpedVRT(old.src_dataset, src_crs=old.src_crs, src_transform=old.src_transform,
+                                         crs=old.crs, transform=stack.transform * Affine.translation(dx, dy),
+                                         width=stack.shape[1], height=stack.shape[0],
+                                         resampling=Resampling.bilinear)
+            old.close()
+
+
+# ---------------------------------------------------------------------------- difference
+
+
+def histogram_lut(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Per band (3, 256) lookup tables that map ``after``'s histograms onto ``before``'s."""
+    luts = np.empty((3, 256), np.uint8)
+    for b in range(3):
+        h_ref = np.bincount(before[..., b].ravel(), minlength=256).cumsum()
+        h_src = np.bincount(after[..., b].ravel(), minlength=256).cumsum()
+        luts[b] = np.searchsorted(h_ref / h_ref[-1], h_src / h_src[-1]).clip(0, 255)
+    return luts
+
+
+def apply_lut(image: np.ndarray, luts: np.ndarray) -> np.ndarray:
+    return np.dstack([luts[b][image[..., b]] for b in range(3)])
+
+
+def difference(before: np.ndarray, after: np.ndarray, method: Method) -> np.ndarray:
+    """The difference image (rows, cols) float32 of two aligned, normalised RGB windows."""
+    if method is Method.CELIK:
+        grey = [cv2.GaussianBlur(cv2.equalizeHist(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)), (5, 5), 0)
+                for x in (before, after)]
+        return np.abs(grey[0].astype(np.float32) - grey[1].astype(np.float32))
+    la, lb = (cv2.cvtColor(x, cv2.COLOR_RGB2LAB).astype(np.float32) for x in (before, after))
+    parts = [np.linalg.norm(cv2.GaussianBlur(la, (0, 0), s) - cv2.GaussianBlur(lb, (0, 0), s), axis=2)
+             for s in (1, 2, 4)]
+    parts.append(np.abs(_local_contrast(la[..., 0]) - _local_contrast(lb[..., 0])))
+    d = sum(p / (np.median(p) + 1e-3) for p in parts) / len(parts)
+    return cv2.GaussianBlur(d.astype(np.float32), (0, 0), 3)
+
+
+def _local_contrast(grey: np.ndarray, sigma: float = 3.0) -> np.ndarray:
+    mean = cv2.GaussianBlur(grey, (0, 0), sigma)
+    return np.sqrt(np.maximum(cv2.GaussianBlur(grey * grey, (0, 0), sigma) - mean * mean, 0))
+
+
+def neighbourhoods(diff: np.ndarray, h: int) -> np.ndarray:
+    """Each pixel's h × h neighbourhood as a vector: (rows · cols, h²) float32 (a view-free copy)."""
+    pad = np.pad(diff, ((h // 2, h - 1 - h // 2),) * 2, mode="reflect")
+    return np.lib.stride_tricks.sliding_window_view(pad, (h, h)).reshape(-1, h * h)
+
+
+@dataclass
+class Classifier:
+    """Celik's PCA + k-means, fitted on difference images; ``change`` is the cluster with the
+    highest mean difference."""
+
+    pca: PCA
+    kmeans: KMeans
+    change: int
+
+    @classmethod
+    def fit(cls, diffs: list[np.ndarray], config: ChangeConfig, seed: int = 0) -> "Classifier":
+        h = config.h
+        blocks = np.vstack([d[: d.shape[0] // h * h, : d.shape[1] // h * h]
+                            .reshape(d.shape[0] // h, h, d.shape[1] // h, h).swapaxes(1, 2).reshape(-1, h * h)
+                            for d in diffs])
+        pca = PCA(config.variance, random_state=seed).fit(blocks)
+        rng = np.random.default_rng(seed)
+        vectors = np.vstack([neighbourhoods(d, h) for d in diffs])
+        pick = rng.choice(len(vectors), size=min(len(vectors), 200_000), replace=False)
+        features = pca.transform(vectors[pick])
+        kmeans = KMeans(config.k, n_init=3, random_state=seed).fit(features)
+        means = [vectors[pick][kmeans.labels_ == c].mean() if np.any(kmeans.labels_ == c) else -np.inf
+                 for c in range(config.k)]
+        return cls(pca, kmeans, int(np.argmax(means)))
+
+    def predict(self, diff: np.ndarray, h: int) -> np.ndarray:
+        labels = self.kmeans.predict(self.pca.transform(neighbourhoods(diff, h)))
+        return (labels == self.change).reshape(diff.shape)
+
+
+def clean(mask: np.ndarray, radius: int, min_area_px: int) -> np.ndarray:
+    """Opening then closing with a disc, then components smaller than ``min_area_px`` dropped."""
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    out = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, disc)
+    out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, disc)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(out, connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area_px
+    keep[0] = False
+    return keep[labels]
+
+
+# ----------------------------------------------------------------------------------- run
+
+
+def _windows(shape: tuple[int, int], block: int):
+    rows, cols = shape
+    for r in range(0, rows, block):
+        for c in range(0, cols, block):
+            yield Window(c, r, min(block, cols - c), min(block, rows - r))
+
+
+def _padded(window: Window) -> Window:
+    return Window(window.col_off - MARGIN, window.row_off - MARGIN, window.width + 2 * MARGIN,
+                  window.height + 2 * MARGIN)
+
+
+def overview(stack: Stack, i: int, size: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """A decimated RGB (rows, cols, 3) and validity of epoch ``i`` over the whole grid."""
+    rows, cols = stack.shape
+    scale = max(rows, cols) / size if max(rows, cols) > size else 1.0
+    shape = (max(1, int(rows / scale)), max(1, int(cols / scale)))
+    data = stack.readers[i].read(out_shape=(stack.readers[i].count,) + shape, masked=True,
+                                 resampling=Resampling.average)
+    rgb = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
+    return np.moveaxis(rgb.filled(0), 0, 2).astype(np.uint8), ~np.ma.getmaskarray(rgb).any(axis=0)
+
+
+class Detector:
+    """Change maps of each later epoch against the first, window by window."""
+
+    def __init__(self, stack: Stack, config: ChangeConfig):
+        self.stack, self.config = stack, config
+        first, valid0 = overview(stack, 0)
+        self.luts = [None]
+        for i in range(1, len(stack.readers)):
+            img, valid = overview(stack, i)
+            both = valid0 & valid
+            self.luts.append(histogram_lut(first[both][None], img[both][None]))
+        windows = list(_windows(stack.shape, config.block))
+        picks = np.linspace(0, len(windows) - 1, min(config.sample_windows, len(windows))).round().astype(int)
+        self.classifiers = [None] + [
+            Classifier.fit([self.difference(windows[p], i)[0] for p in sorted(set(picks))], config)
+            for i in range(1, len(stack.readers))]
+
+    def difference(self, window: Window, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Difference of epoch ``i`` against the first over ``window`` padded by MARGIN."""
+        padded = _padded(window)
+        a, va = self.stack.read(0, padded)
+        b, vb = self.stack.read(i, padded)
+        valid = va & vb
+        b = apply_lut(b, self.luts[i])
+        b[~valid] = a[~valid]                       # no-data does not look like change
+        return difference(a, b, self.config.method), valid
+
+    def window_maps(self, window: Window) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Per later epoch: change mask, validity and difference over ``window`` (cropped)."""
+        inner = (slice(MARGIN, MARGIN + window.height), slice(MARGIN, MARGIN + window.width))
+        masks, valids, diffs = [], [], []
+        for i in range(1, len(self.stack.readers)):
+            diff, valid = self.difference(window, i)
+            raw = self.classifiers[i].predict(diff, self.config.h) & valid
+            masks.append(clean(raw, self.config.radius, self.config.min_area_px)[inner])
+            valids.append(valid[inner])
+            diffs.append(diff[inner])
+        return masks, valids, diffs
+
+
+def _write_mask(dst, window: Window, mask: np.ndarray, valid: np.ndarray) -> None:
+    dst.write(np.where(valid, mask.astype(np.uint8), NODATA)[None], window=window)
+
+
+def _open_map(path: Path, stack: Stack):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        return _create_map(path, stack)
+
+
+def _create_map(path: Path, stack: Stack):
+    return rasterio.open(path, "w", driver="GTiff", width=stack.shape[1], height=stack.shape[0], count=1,
+                         dtype="uint8", nodata=NODATA, crs=stack.crs,
+                         transform=stack.transform if stack.crs is not None else Affine.identity(),
+                         tiled=True, blockxsize=256, blockysize=256, compress="deflate")
+
+
+def _window_polygons(mask: np.ndarray, diff: np.ndarray, transform: Affine) -> list[tuple]:
+    """(polygon, pixel count, summed difference) of each change component in a window."""
+    import shapely.geometry
+    from rasterio.features import shapes
+
+    count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return []
+    sums = np.bincount(labels.ravel(), weights=diff.ravel(), minlength=count)
+    sizes = np.bincount(labels.ravel(), minlength=count)
+    return [(shapely.geometry.shape(geom), int(sizes[int(v)]), float(sums[int(v)]))
+            for geom, v in shapes(labels.astype(np.int32), mask=mask, transform=transform, connectivity=8)]
+
+
+def _merge_polygons(parts: list[tuple], pixel_area: float) -> list[dict]:
+    """Union the window pieces of each change and carry their area and mean difference."""
+    import shapely
+
+    if not parts:
+        return []
+    merged = shapely.union_all([p[0] for p in parts])
+    pieces = list(getattr(merged, "geoms", [merged]))
+    tree = shapely.STRtree([p[0] for p in parts])
+    out = []
+    for piece in pieces:
+        members = [parts[j] for j in tree.query(piece, predicate="intersects")]
+        pixels = sum(m[1] for m in members)
+        out.append({"geometry": piece, "area_m2": pixels * pixel_area,
+                    "mean_difference": sum(m[2] for m in members) / max(pixels, 1)})
+    return out
+
+
+def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = ChangeConfig(),
+               progress=None) -> dict:
+    """Detect changes between ``paths`` (first = reference) and write OUT/change.tif,
+    changes.geojson, overlays and report.json. Returns the report.
+
+    With three or more epochs each later one is compared with the first, written as
+    ``change_<i>.tif``, and ``change.tif`` is their AND: a change must persist in every later
+    epoch, so a shadow or a car seen once drops out.
+    """
+    paths = [Path(p) for p in paths]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    stack = open_stack(paths)
+    if config.coregister:
+        coregister(stack)
+    detector = Detector(stack, config)
+    epochs = len(paths) - 1
+    single = [out / f"change_{i}.tif" for i in range(1, epochs + 1)] if epochs > 1 else []
+    writers = [_open_map(p, stack) for p in [out / "change.tif", *single]]
+    parts, changed, valid_px = [], 0, 0
+    windows = list(_windows(stack.shape, config.block))
+    try:
+        for n, window in enumerate(windows):
+            masks, valids, diffs = detector.window_maps(window)
+            final, valid = np.logical_and.reduce(masks), np.logical_and.reduce(valids)
+            _write_mask(writers[0], window, final, valid)
+            for w, m, v in zip(writers[1:], masks, valids):
+                _write_mask(w, window, m, v)
+            changed += int(final.sum())
+            valid_px += int(valid.sum())
+            transform = stack.transform * Affine.translation(window.col_off, window.row_off)
+            parts += _window_polygons(final, np.mean(diffs, axis=0), transform)
+            if progress:
+                progress(n + 1, len(windows))
+    finally:
+        for w in writers:
+            w.close()
+    polygons = _merge_polygons(parts, stack.pixel_area_m2)
+    _write_geojson(out / "changes.geojson", polygons, stack)
+    write_overlays(stack, out)
+    res = abs(stack.transform.a)
+    report = {
+        "inputs": [str(p) for p in paths], "method": config.method.value,
+        "config": {k: (v.value if isinstance(v, enum.Enum) else v) for k, v in asdict(config).items()},
+        "georeferenced": stack.crs is not None, "crs": str(stack.crs) if stack.crs else None,
+        "shape": list(stack.shape), "pixel_size": res,
+        "shifts_px": stack.shifts_px, "shifts_m": [(dx * res, dy * res) for dx, dy in stack.shifts_px],
+        "pixels_valid": valid_px, "pixels_changed": changed,
+        "changed_area_m2": changed * stack.pixel_area_m2, "changes": len(polygons),
+        "seconds": round(time.perf_counter() - start, 2),
+    }
+    with atomic_path(out / "report.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=1))
+    for reader in stack.readers:
+        reader.close()
+    return report
+
+
+def _write_geojson(path: Path, polygons: list[dict], stack: Stack) -> None:
+    import shapely
+    from rasterio.warp import transform_geom
+
+    features = []
+    for p in polygons:
+        geom = shapely.geometry.mapping(p["geometry"])
+        if stack.crs is not None:
+            geom = transform_geom(stack.crs, "EPSG:4326", geom)
+        features.append({"type": "Feature", "geometry": geom,
+                         "properties": {"area_m2": round(p["area_m2"], 2),
+                                        "mean_difference": round(p["mean_difference"], 3)}})
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
+
+
+def write_overlays(stack: Stack, out: Path, size: int = 1600) -> None:
+    """``before.png`` and ``after.png`` (the first and last epochs) with the changes outlined."""
+    with rasterio.open(out / "change.tif") as src:
+        first, _ = overview(stack, 0, size)
+        mask = src.read(1, out_shape=first.shape[:2], resampling=Resampling.nearest) == 1
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    for name, i in (("before.png", 0), ("after.png", len(stack.readers) - 1)):
+        image = cv2.cvtColor(overview(stack, i, size)[0], cv2.COLOR_RGB2BGR)
+        cv2.drawContours(image, contours, -1, (0, 0, 255), 2)
+        cv2.imwrite(str(out / name), image)
+
+
+def scores(predicted: np.ndarray, truth: np.ndarray, valid: np.ndarray | None = None) -> dict:
+    """Precision, recall, F1 and Cohen's kappa of a change mask against the truth, and the counts."""
+    valid = np.ones_like(truth, bool) if valid is None else valid
+    p, t = predicted[valid].astype(bool), truth[valid].astype(bool)
+    tp, fp, fn = int(np.sum(p & t)), int(np.sum(p & ~t)), int(np.sum(~p & t))
+    tn = int(p.size - tp - fp - fn)
+    return {"tp": tp, "fp": fp, "fn": fn, "tn": tn, **metrics(tp, fp, fn, tn)}
+
+
+def metrics(tp: int, fp: int, fn: int, tn: int) -> dict:
+    n = tp + fp + fn + tn
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / (tp + fn) if tp + fn else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    observed = (tp + tn) / n
+    expected = ((tp + fp) * (tp + fn) + (fn + tn) * (fp + tn)) / n**2
+    kappa = (observed - expected) / (1 - expected) if expected < 1 else 0.0
+    return {"precision": precision, "recall": recall, "f1": f1, "kappa": kappa}
