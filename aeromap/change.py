@@ -48,6 +48,10 @@ log = logging.getLogger(__name__)
 NODATA = 255
 #: pixels of context around each window for the filters
 MARGIN = 32
+#: multiscale: besides the highest cluster, clusters whose mean difference is this many times
+#: the median difference are change too (where most of the scene is unchanged, k-means spends
+#: its clusters on the noise and the highest alone misses the weaker changes)
+CHANGE_RATIO = 3.5
 #: a stand-in CRS for plain (not georeferenced) images: pixel (col, row) → (col, −row)
 PLAIN_CRS = "EPSG:3857"
 
@@ -145,7 +149,10 @@ def _georeferenced_stack(paths, sources) -> Stack:
     if w >= e or s_ >= n:
         raise InputError(f"{', '.join(p.name for p in paths)}: the images do not overlap")
     res = max(abs(sources[0].res[0]), abs(sources[0].res[1]))
-    cols, rows = int((e - w) / res), int((n - s_) / res)
+    left, top = sources[0].bounds.left, sources[0].bounds.top      # snap to the first one's pixels
+    w = left + np.ceil((w - left) / res - 1e-6) * res
+    n = top - np.ceil((top - n) / res - 1e-6) * res
+    cols, rows = int((e - w) / res + 1e-6), int((n - s_) / res + 1e-6)
     transform = Affine(res, 0, w, 0, -res, n)
     readers = [WarpedVRT(src, crs=crs, transform=transform, width=cols, height=rows,
                          resampling=Resampling.bilinear) for src in sources]
@@ -225,7 +232,7 @@ class Classifier:
 
     pca: PCA
     kmeans: KMeans
-    change: int
+    change: list[int]
 
     @classmethod
     def fit(cls, diffs: list[np.ndarray], config: ChangeConfig, seed: int = 0) -> "Classifier":
@@ -239,13 +246,18 @@ class Classifier:
         pick = rng.choice(len(vectors), size=min(len(vectors), 200_000), replace=False)
         features = pca.transform(vectors[pick])
         kmeans = KMeans(config.k, n_init=3, random_state=seed).fit(features)
-        means = [vectors[pick][kmeans.labels_ == c].mean() if np.any(kmeans.labels_ == c) else -np.inf
-                 for c in range(config.k)]
-        return cls(pca, kmeans, int(np.argmax(means)))
+        means = np.array([vectors[pick][kmeans.labels_ == c].mean() if np.any(kmeans.labels_ == c) else -np.inf
+                          for c in range(config.k)])
+        if config.method is Method.CELIK:            # the published rule: the highest cluster only
+            change = [int(np.argmax(means))]
+        else:              # and every other cluster far above the image's typical difference
+            typical = float(np.median(vectors[pick]))
+            change = sorted({int(np.argmax(means))} | {c for c in range(config.k) if means[c] >= CHANGE_RATIO * typical})
+        return cls(pca, kmeans, change)
 
     def predict(self, diff: np.ndarray, h: int) -> np.ndarray:
         labels = self.kmeans.predict(self.pca.transform(neighbourhoods(diff, h)))
-        return (labels == self.change).reshape(diff.shape)
+        return np.isin(labels, self.change).reshape(diff.shape)
 
 
 def clean(mask: np.ndarray, radius: int, min_area_px: int) -> np.ndarray:
