@@ -219,45 +219,66 @@ def _local_contrast(grey: np.ndarray, sigma: float = 3.0) -> np.ndarray:
     return np.sqrt(np.maximum(cv2.GaussianBlur(grey * grey, (0, 0), sigma) - mean * mean, 0))
 
 
-def neighbourhoods(diff: np.ndarray, h: int) -> np.ndarray:
-    """Each pixel's h × h neighbourhood as a vector: (rows · cols, h²) float32 (a view-free copy)."""
+def neighbourhoods(diff: np.ndarray, h: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The h × h neighbourhoods (N, h²) of the pixels ``(rows, cols)``, mirrored at the borders;
+    a pixel's neighbourhood starts h // 2 before it, as ``cv2.filter2D``'s anchor does."""
     pad = np.pad(diff, ((h // 2, h - 1 - h // 2),) * 2, mode="reflect")
-    return np.lib.stride_tricks.sliding_window_view(pad, (h, h)).reshape(-1, h * h)
+    du, dv = np.divmod(np.arange(h * h), h)
+    return pad[rows[:, None] + du, cols[:, None] + dv]
 
 
 @dataclass
 class Classifier:
-    """Celik's PCA + k-means, fitted on difference images; ``change`` is the cluster with the
-    highest mean difference."""
+    """Celik's PCA + k-means, fitted on a sample of difference images.
+
+    Projecting every pixel's neighbourhood onto a principal component is a correlation with
+    that component's h × h kernel, so :meth:`predict` runs as image filters, never building the
+    (pixels × h²) matrix.
+    """
 
     pca: PCA
     kmeans: KMeans
     change: list[int]
+    h: int
 
     @classmethod
     def fit(cls, diffs: list[np.ndarray], config: ChangeConfig, seed: int = 0) -> "Classifier":
         h = config.h
+        rng = np.random.default_rng(seed)
         blocks = np.vstack([d[: d.shape[0] // h * h, : d.shape[1] // h * h]
                             .reshape(d.shape[0] // h, h, d.shape[1] // h, h).swapaxes(1, 2).reshape(-1, h * h)
                             for d in diffs])
         pca = PCA(config.variance, random_state=seed).fit(blocks)
-        rng = np.random.default_rng(seed)
-        vectors = np.vstack([neighbourhoods(d, h) for d in diffs])
-        pick = rng.choice(len(vectors), size=min(len(vectors), 200_000), replace=False)
-        features = pca.transform(vectors[pick])
-        kmeans = KMeans(config.k, n_init=3, random_state=seed).fit(features)
-        means = np.array([vectors[pick][kmeans.labels_ == c].mean() if np.any(kmeans.labels_ == c) else -np.inf
+        per = 200_000 // len(diffs)
+        vectors = np.vstack([neighbourhoods(d, h, rng.integers(0, d.shape[0], per), rng.integers(0, d.shape[1], per))
+                             for d in diffs])
+        kmeans = KMeans(config.k, n_init=3, random_state=seed).fit(pca.transform(vectors))
+        means = np.array([vectors[kmeans.labels_ == c].mean() if np.any(kmeans.labels_ == c) else -np.inf
                           for c in range(config.k)])
         if config.method is Method.CELIK:            # the published rule: the highest cluster only
             change = [int(np.argmax(means))]
         else:              # and every other cluster far above the image's typical difference
-            typical = float(np.median(vectors[pick]))
+            typical = float(np.median(vectors))
             change = sorted({int(np.argmax(means))} | {c for c in range(config.k) if means[c] >= CHANGE_RATIO * typical})
-        return cls(pca, kmeans, change)
+        return cls(pca, kmeans, change, h)
 
-    def predict(self, diff: np.ndarray, h: int) -> np.ndarray:
-        labels = self.kmeans.predict(self.pca.transform(neighbourhoods(diff, h)))
-        return np.isin(labels, self.change).reshape(diff.shape)
+    def features(self, diff: np.ndarray) -> np.ndarray:
+        """PCA coordinates of every pixel's neighbourhood: (rows, cols, components) float32."""
+        h = self.h
+        out = np.empty(diff.shape + (self.pca.n_components_,), np.float32)
+        offset = self.pca.components_ @ self.pca.mean_
+        for j, component in enumerate(self.pca.components_):
+            kernel = component.reshape(h, h).astype(np.float32)
+            out[..., j] = cv2.filter2D(diff, cv2.CV_32F, kernel, anchor=(h // 2, h // 2),
+                                       borderType=cv2.BORDER_REFLECT_101) - offset[j]
+        return out
+
+    def predict(self, diff: np.ndarray) -> np.ndarray:
+        """Change mask (rows, cols) of a difference image: nearest cluster centre in change."""
+        features = self.features(diff.astype(np.float32))
+        centres = self.kmeans.cluster_centers_.astype(np.float32)
+        distance = np.stack([np.sum((features - c) ** 2, axis=-1) for c in centres])
+        return np.isin(np.argmin(distance, axis=0), self.change)
 
 
 def clean(mask: np.ndarray, radius: int, min_area_px: int) -> np.ndarray:
@@ -330,7 +351,7 @@ class Detector:
         masks, valids, diffs = [], [], []
         for i in range(1, len(self.stack.readers)):
             diff, valid = self.difference(window, i)
-            raw = self.classifiers[i].predict(diff, self.config.h) & valid
+            raw = self.classifiers[i].predict(diff) & valid
             masks.append(clean(raw, self.config.radius, self.config.min_area_px)[inner])
             valids.append(valid[inner])
             diffs.append(diff[inner])

@@ -152,3 +152,15 @@ def test_cli(site, tmp_path):
     assert json.loads((tmp_path / "report.json").read_text())["method"] == "celik"
     bad = CliRunner().invoke(main, ["change", str(out / "t0.tif"), "-o", str(tmp_path / "z")])
     assert bad.exit_code == 1 and "at least two" in bad.stderr
+
+
+def test_pca_projection_by_filters_equals_the_explicit_one():
+    from aeromap.change import Classifier, neighbourhoods
+
+    diff = np.random.default_rng(0).random((50, 60)).astype(np.float32)
+    classifier = Classifier.fit([diff], ChangeConfig())
+    rows, cols = np.mgrid[0:50, 0:60]
+    explicit = classifier.pca.transform(neighbourhoods(diff, 4, rows.ravel(), cols.ravel()))
+    np.testing.assert_allclose(classifier.features(diff).reshape(explicit.shape), explicit, atol=1e-5)
+    labels = classifier.kmeans.predict(explicit).reshape(diff.shape)
+    np.testing.assert_array_equal(classifier.predict(diff), np.isin(labels, classifier.change))
