@@ -24,8 +24,10 @@ from __future__ import annotations
 import enum
 import json
 import logging
+import threading
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -72,7 +74,8 @@ class ChangeConfig:
     radius: int = 2             # opening then closing, disc radius in pixels
     min_area_px: int = 100      # changes smaller than this are dropped
     block: int = 2048           # window size (bounds memory)
-    sample_windows: int = 4     # windows the PCA and k-means are fitted on
+    sample_windows: int = 4     # windows the PCA and k-means are fitted on …
+    sample_size: int = 1024     # … of at most this many pixels a side
     coregister: bool = True     # measure and remove a residual shift
 
 
@@ -88,6 +91,7 @@ class Stack:
     crs: object | None           # None for plain images
     shape: tuple[int, int]
     shifts_px: list[tuple[float, float]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)    # GDAL handles are not thread-safe
 
     @property
     def pixel_area_m2(self) -> float:
@@ -104,7 +108,8 @@ class Stack:
         c1 = min(int(window.col_off) + cols, self.shape[1])
         if r1 <= r0 or c1 <= c0:
             return rgb, valid
-        data = self.readers[i].read(window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
+        with self.lock:
+            data = self.readers[i].read(window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
         bands = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
         inner = (slice(r0 - int(window.row_off), r1 - int(window.row_off)),
                  slice(c0 - int(window.col_off), c1 - int(window.col_off)))
@@ -207,11 +212,16 @@ def difference(before: np.ndarray, after: np.ndarray, method: Method) -> np.ndar
                 for x in (before, after)]
         return np.abs(grey[0].astype(np.float32) - grey[1].astype(np.float32))
     la, lb = (cv2.cvtColor(x, cv2.COLOR_RGB2LAB).astype(np.float32) for x in (before, after))
-    parts = [np.linalg.norm(cv2.GaussianBlur(la, (0, 0), s) - cv2.GaussianBlur(lb, (0, 0), s), axis=2)
-             for s in (1, 2, 4)]
+    parts = [_colour_distance(cv2.GaussianBlur(la, (0, 0), s), cv2.GaussianBlur(lb, (0, 0), s)) for s in (1, 2, 4)]
     parts.append(np.abs(_local_contrast(la[..., 0]) - _local_contrast(lb[..., 0])))
-    d = sum(p / (np.median(p) + 1e-3) for p in parts) / len(parts)
+    d = sum(p / (np.median(p[::4, ::4]) + 1e-3) for p in parts) / len(parts)
     return cv2.GaussianBlur(d.astype(np.float32), (0, 0), 3)
+
+
+def _colour_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance over the channels of two (rows, cols, 3) float32 images."""
+    d = cv2.subtract(a, b)
+    return cv2.sqrt(cv2.transform(cv2.multiply(d, d), np.ones((1, 3), np.float32)))
 
 
 def _local_contrast(grey: np.ndarray, sigma: float = 3.0) -> np.ndarray:
@@ -302,6 +312,17 @@ def _windows(shape: tuple[int, int], block: int):
             yield Window(c, r, min(block, cols - c), min(block, rows - r))
 
 
+def _sample_windows(shape: tuple[int, int], count: int, size: int) -> list[Window]:
+    """Up to ``count`` windows of at most ``size`` px spread evenly over the grid."""
+    rows, cols = shape
+    h, w = min(size, rows), min(size, cols)
+    per_side = max(1, int(np.ceil(np.sqrt(count))))
+    offsets_r = np.linspace(0, rows - h, per_side).round().astype(int)
+    offsets_c = np.linspace(0, cols - w, per_side).round().astype(int)
+    windows = {(int(r), int(c)) for r in offsets_r for c in offsets_c}
+    return [Window(c, r, w, h) for r, c in sorted(windows)][:count]
+
+
 def _padded(window: Window) -> Window:
     return Window(window.col_off - MARGIN, window.row_off - MARGIN, window.width + 2 * MARGIN,
                   window.height + 2 * MARGIN)
@@ -313,7 +334,7 @@ def overview(stack: Stack, i: int, size: int = 1024) -> tuple[np.ndarray, np.nda
     scale = max(rows, cols) / size if max(rows, cols) > size else 1.0
     shape = (max(1, int(rows / scale)), max(1, int(cols / scale)))
     data = stack.readers[i].read(out_shape=(stack.readers[i].count,) + shape, masked=True,
-                                 resampling=Resampling.average)
+                                 resampling=Resampling.nearest)
     rgb = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
     return np.moveaxis(rgb.filled(0), 0, 2).astype(np.uint8), ~np.ma.getmaskarray(rgb).any(axis=0)
 
@@ -323,17 +344,15 @@ class Detector:
 
     def __init__(self, stack: Stack, config: ChangeConfig):
         self.stack, self.config = stack, config
-        first, valid0 = overview(stack, 0)
+        self.overviews = [overview(stack, i) for i in range(len(stack.readers))]
+        first, valid0 = self.overviews[0]
         self.luts = [None]
-        for i in range(1, len(stack.readers)):
-            img, valid = overview(stack, i)
+        for img, valid in self.overviews[1:]:
             both = valid0 & valid
             self.luts.append(histogram_lut(first[both][None], img[both][None]))
-        windows = list(_windows(stack.shape, config.block))
-        picks = np.linspace(0, len(windows) - 1, min(config.sample_windows, len(windows))).round().astype(int)
-        self.classifiers = [None] + [
-            Classifier.fit([self.difference(windows[p], i)[0] for p in sorted(set(picks))], config)
-            for i in range(1, len(stack.readers))]
+        samples = _sample_windows(stack.shape, config.sample_windows, config.sample_size)
+        self.classifiers = [None] + [Classifier.fit([self.difference(w, i)[0] for w in samples], config)
+                                     for i in range(1, len(stack.readers))]
 
     def difference(self, window: Window, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Difference of epoch ``i`` against the first over ``window`` padded by MARGIN."""
@@ -376,7 +395,8 @@ def _create_map(path: Path, stack: Stack):
 
 
 def _window_polygons(mask: np.ndarray, diff: np.ndarray, transform: Affine) -> list[tuple]:
-    """(polygon, pixel count, summed difference) of each change component in a window."""
+    """(polygon, pixel count, summed difference, touches the window's edge) of each change
+    component in a window."""
     import shapely.geometry
     from rasterio.features import shapes
 
@@ -385,26 +405,30 @@ def _window_polygons(mask: np.ndarray, diff: np.ndarray, transform: Affine) -> l
         return []
     sums = np.bincount(labels.ravel(), weights=diff.ravel(), minlength=count)
     sizes = np.bincount(labels.ravel(), minlength=count)
-    return [(shapely.geometry.shape(geom), int(sizes[int(v)]), float(sums[int(v)]))
+    edge = np.zeros(count, bool)
+    edge[np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])] = True
+    return [(shapely.geometry.shape(geom), int(sizes[int(v)]), float(sums[int(v)]), bool(edge[int(v)]))
             for geom, v in shapes(labels.astype(np.int32), mask=mask, transform=transform, connectivity=8)]
 
 
 def _merge_polygons(parts: list[tuple], pixel_area: float) -> list[dict]:
-    """Union the window pieces of each change and carry their area and mean difference."""
+    """Each change as one polygon with its area and mean difference: pieces cut by window edges
+    are united, the others pass through."""
     import shapely
 
-    if not parts:
-        return []
-    merged = shapely.union_all([p[0] for p in parts])
-    pieces = list(getattr(merged, "geoms", [merged]))
-    tree = shapely.STRtree([p[0] for p in parts])
-    out = []
-    for piece in pieces:
-        members = [parts[j] for j in tree.query(piece, predicate="intersects")]
+    whole = [{"geometry": g, "area_m2": n * pixel_area, "mean_difference": total / max(n, 1)}
+             for g, n, total, edge in parts if not edge]
+    cut = [p for p in parts if p[3]]
+    if not cut:
+        return whole
+    merged = shapely.union_all([p[0] for p in cut])
+    tree = shapely.STRtree([p[0] for p in cut])
+    for piece in getattr(merged, "geoms", [merged]):
+        members = [cut[j] for j in tree.query(piece, predicate="intersects")]
         pixels = sum(m[1] for m in members)
-        out.append({"geometry": piece, "area_m2": pixels * pixel_area,
-                    "mean_difference": sum(m[2] for m in members) / max(pixels, 1)})
-    return out
+        whole.append({"geometry": piece, "area_m2": pixels * pixel_area,
+                      "mean_difference": sum(m[2] for m in members) / max(pixels, 1)})
+    return whole
 
 
 def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = ChangeConfig(),
@@ -430,24 +454,25 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     parts, changed, valid_px = [], 0, 0
     windows = list(_windows(stack.shape, config.block))
     try:
-        for n, window in enumerate(windows):
-            masks, valids, diffs = detector.window_maps(window)
-            final, valid = np.logical_and.reduce(masks), np.logical_and.reduce(valids)
-            _write_mask(writers[0], window, final, valid)
-            for w, m, v in zip(writers[1:], masks, valids):
-                _write_mask(w, window, m, v)
-            changed += int(final.sum())
-            valid_px += int(valid.sum())
-            transform = stack.transform * Affine.translation(window.col_off, window.row_off)
-            parts += _window_polygons(final, np.mean(diffs, axis=0), transform)
-            if progress:
-                progress(n + 1, len(windows))
+        with ThreadPoolExecutor(max_workers=2) as pool:    # OpenCV and numpy release the GIL
+            results = pool.map(detector.window_maps, windows)
+            for n, (window, (masks, valids, diffs)) in enumerate(zip(windows, results)):
+                final, valid = np.logical_and.reduce(masks), np.logical_and.reduce(valids)
+                _write_mask(writers[0], window, final, valid)
+                for w, m, v in zip(writers[1:], masks, valids):
+                    _write_mask(w, window, m, v)
+                changed += int(final.sum())
+                valid_px += int(valid.sum())
+                transform = stack.transform * Affine.translation(window.col_off, window.row_off)
+                parts += _window_polygons(final, np.mean(diffs, axis=0), transform)
+                if progress:
+                    progress(n + 1, len(windows))
     finally:
         for w in writers:
             w.close()
     polygons = _merge_polygons(parts, stack.pixel_area_m2)
     _write_geojson(out / "changes.geojson", polygons, stack)
-    write_overlays(stack, out)
+    write_overlays(detector.overviews, out)
     res = abs(stack.transform.a)
     report = {
         "inputs": [str(p) for p in paths], "method": config.method.value,
@@ -468,28 +493,30 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
 
 def _write_geojson(path: Path, polygons: list[dict], stack: Stack) -> None:
     import shapely
-    from rasterio.warp import transform_geom
+    import shapely.geometry
 
+    geometries = [p["geometry"] for p in polygons]
+    if stack.crs is not None and geometries:
+        from pyproj import Transformer
+
+        to_lonlat = Transformer.from_crs(stack.crs, "EPSG:4326", always_xy=True)
+        geometries = shapely.transform(geometries, lambda xy: np.column_stack(to_lonlat.transform(xy[:, 0], xy[:, 1])))
     features = []
-    for p in polygons:
-        geom = shapely.geometry.mapping(p["geometry"])
-        if stack.crs is not None:
-            geom = transform_geom(stack.crs, "EPSG:4326", geom)
-        features.append({"type": "Feature", "geometry": geom,
+    for p, geom in zip(polygons, geometries):
+        features.append({"type": "Feature", "geometry": shapely.geometry.mapping(geom),
                          "properties": {"area_m2": round(p["area_m2"], 2),
                                         "mean_difference": round(p["mean_difference"], 3)}})
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
 
 
-def write_overlays(stack: Stack, out: Path, size: int = 1600) -> None:
-    """``before.png`` and ``after.png`` (the first and last epochs) with the changes outlined."""
+def write_overlays(overviews: list[tuple[np.ndarray, np.ndarray]], out: Path) -> None:
+    """``before.png`` and ``after.png`` (the first and last epochs' overviews) with the changes outlined."""
     with rasterio.open(out / "change.tif") as src:
-        first, _ = overview(stack, 0, size)
-        mask = src.read(1, out_shape=first.shape[:2], resampling=Resampling.nearest) == 1
+        mask = src.read(1, out_shape=overviews[0][0].shape[:2], resampling=Resampling.nearest) == 1
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    for name, i in (("before.png", 0), ("after.png", len(stack.readers) - 1)):
-        image = cv2.cvtColor(overview(stack, i, size)[0], cv2.COLOR_RGB2BGR)
+    for name, i in (("before.png", 0), ("after.png", len(overviews) - 1)):
+        image = cv2.cvtColor(overviews[i][0], cv2.COLOR_RGB2BGR)
         cv2.drawContours(image, contours, -1, (0, 0, 255), 2)
         cv2.imwrite(str(out / name), image)
 
