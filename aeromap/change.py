@@ -12,11 +12,13 @@ Two difference images (``Method``):
 * ``celik`` — the published one: grey levels, histogram equalisation and a 5 × 5 Gaussian blur,
   absolute difference;
 * ``multiscale`` (default) — colour and texture: the CIE Lab distance after histogram matching
-  at three scales (σ = 1, 2, 4 px) plus the difference of local contrast, each normalised by its
-  median, then blurred. The same PCA + k-means classifier follows.
+  at three scales (σ = 1, 2 px, and 4 px on a half-resolution copy) plus the difference of local
+  contrast, each normalised by its median, then blurred. The same PCA + k-means classifier
+  follows; besides the highest cluster, any cluster far above the typical difference is change.
 
-Everything runs window by window (with a margin for the filters), so memory does not grow with
-the rasters; PCA and k-means are fitted once on a sample of windows.
+Everything runs window by window (with a margin for the filters, two windows at a time), so
+memory does not grow with the rasters; histogram matching, PCA and k-means are fitted once on a
+sample of windows.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ from aeromap.rasters import atomic_path
 log = logging.getLogger(__name__)
 
 NODATA = 255
+#: long side of the overlay pictures, px
+OVERLAY_SIZE = 1600
 #: pixels of context around each window for the filters
 MARGIN = 32
 #: multiscale: besides the highest cluster, clusters whose mean difference is this many times
@@ -212,7 +216,9 @@ def difference(before: np.ndarray, after: np.ndarray, method: Method) -> np.ndar
                 for x in (before, after)]
         return np.abs(grey[0].astype(np.float32) - grey[1].astype(np.float32))
     la, lb = (cv2.cvtColor(x, cv2.COLOR_RGB2LAB).astype(np.float32) for x in (before, after))
-    parts = [_colour_distance(cv2.GaussianBlur(la, (0, 0), s), cv2.GaussianBlur(lb, (0, 0), s)) for s in (1, 2, 4)]
+    parts = [_colour_distance(cv2.GaussianBlur(la, (0, 0), s), cv2.GaussianBlur(lb, (0, 0), s)) for s in (1, 2)]
+    half = [cv2.GaussianBlur(cv2.pyrDown(x), (0, 0), 2) for x in (la, lb)]    # σ = 4 at half resolution
+    parts.append(cv2.resize(_colour_distance(*half), (la.shape[1], la.shape[0]), interpolation=cv2.INTER_LINEAR))
     parts.append(np.abs(_local_contrast(la[..., 0]) - _local_contrast(lb[..., 0])))
     d = sum(p / (np.median(p[::4, ::4]) + 1e-3) for p in parts) / len(parts)
     return cv2.GaussianBlur(d.astype(np.float32), (0, 0), 3)
@@ -328,53 +334,51 @@ def _padded(window: Window) -> Window:
                   window.height + 2 * MARGIN)
 
 
-def overview(stack: Stack, i: int, size: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """A decimated RGB (rows, cols, 3) and validity of epoch ``i`` over the whole grid."""
-    rows, cols = stack.shape
-    scale = max(rows, cols) / size if max(rows, cols) > size else 1.0
-    shape = (max(1, int(rows / scale)), max(1, int(cols / scale)))
-    data = stack.readers[i].read(out_shape=(stack.readers[i].count,) + shape, masked=True,
-                                 resampling=Resampling.nearest)
-    rgb = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
-    return np.moveaxis(rgb.filled(0), 0, 2).astype(np.uint8), ~np.ma.getmaskarray(rgb).any(axis=0)
-
-
 class Detector:
     """Change maps of each later epoch against the first, window by window."""
 
     def __init__(self, stack: Stack, config: ChangeConfig):
         self.stack, self.config = stack, config
-        self.overviews = [overview(stack, i) for i in range(len(stack.readers))]
-        first, valid0 = self.overviews[0]
-        self.luts = [None]
-        for img, valid in self.overviews[1:]:
-            both = valid0 & valid
-            self.luts.append(histogram_lut(first[both][None], img[both][None]))
         samples = _sample_windows(stack.shape, config.sample_windows, config.sample_size)
+        self.luts = [None] + [self._fit_lut(samples, i) for i in range(1, len(stack.readers))]
         self.classifiers = [None] + [Classifier.fit([self.difference(w, i)[0] for w in samples], config)
                                      for i in range(1, len(stack.readers))]
 
-    def difference(self, window: Window, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Difference of epoch ``i`` against the first over ``window`` padded by MARGIN."""
-        padded = _padded(window)
-        a, va = self.stack.read(0, padded)
-        b, vb = self.stack.read(i, padded)
+    def _fit_lut(self, samples: list[Window], i: int) -> np.ndarray:
+        """Histogram matching of epoch ``i`` onto the first, from the sample windows."""
+        pairs = [(self.stack.read(0, w), self.stack.read(i, w)) for w in samples]
+        first = np.concatenate([a[va & vb] for (a, va), (b, vb) in pairs])
+        later = np.concatenate([b[va & vb] for (a, va), (b, vb) in pairs])
+        return histogram_lut(first[None], later[None])
+
+    def _difference(self, a, va, b, vb, i: int) -> tuple[np.ndarray, np.ndarray]:
         valid = va & vb
         b = apply_lut(b, self.luts[i])
         b[~valid] = a[~valid]                       # no-data does not look like change
         return difference(a, b, self.config.method), valid
 
-    def window_maps(self, window: Window) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-        """Per later epoch: change mask, validity and difference over ``window`` (cropped)."""
+    def difference(self, window: Window, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Difference of epoch ``i`` against the first over ``window`` padded by MARGIN."""
+        padded = _padded(window)
+        return self._difference(*self.stack.read(0, padded), *self.stack.read(i, padded), i)
+
+    def window_maps(self, window: Window, scale: float) -> tuple[list, list, list, tuple]:
+        """Per later epoch: change mask, validity and difference over ``window`` (cropped), and
+        thumbnails of the first and last epochs at ``scale``."""
+        padded = _padded(window)
         inner = (slice(MARGIN, MARGIN + window.height), slice(MARGIN, MARGIN + window.width))
+        a, va = self.stack.read(0, padded)
         masks, valids, diffs = [], [], []
         for i in range(1, len(self.stack.readers)):
-            diff, valid = self.difference(window, i)
+            b, vb = self.stack.read(i, padded)
+            diff, valid = self._difference(a, va, b.copy(), vb, i)
             raw = self.classifiers[i].predict(diff) & valid
             masks.append(clean(raw, self.config.radius, self.config.min_area_px)[inner])
             valids.append(valid[inner])
             diffs.append(diff[inner])
-        return masks, valids, diffs
+        size = (max(1, round(window.width * scale)), max(1, round(window.height * scale)))
+        thumbs = tuple(cv2.resize(x[inner], size, interpolation=cv2.INTER_AREA) for x in (a, b))
+        return masks, valids, diffs, thumbs
 
 
 def _write_mask(dst, window: Window, mask: np.ndarray, valid: np.ndarray) -> None:
@@ -454,9 +458,15 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     parts, changed, valid_px = [], 0, 0
     windows = list(_windows(stack.shape, config.block))
     try:
+        scale = min(1.0, OVERLAY_SIZE / max(stack.shape))
+        overlays = [np.zeros((round(stack.shape[0] * scale) + 1, round(stack.shape[1] * scale) + 1, 3), np.uint8)
+                    for _ in range(2)]
         with ThreadPoolExecutor(max_workers=2) as pool:    # OpenCV and numpy release the GIL
-            results = pool.map(detector.window_maps, windows)
-            for n, (window, (masks, valids, diffs)) in enumerate(zip(windows, results)):
+            results = pool.map(lambda w: detector.window_maps(w, scale), windows)
+            for n, (window, (masks, valids, diffs, thumbs)) in enumerate(zip(windows, results)):
+                r, c = round(window.row_off * scale), round(window.col_off * scale)
+                for canvas, thumb in zip(overlays, thumbs):
+                    canvas[r:r + thumb.shape[0], c:c + thumb.shape[1]] = thumb
                 final, valid = np.logical_and.reduce(masks), np.logical_and.reduce(valids)
                 _write_mask(writers[0], window, final, valid)
                 for w, m, v in zip(writers[1:], masks, valids):
@@ -472,7 +482,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
             w.close()
     polygons = _merge_polygons(parts, stack.pixel_area_m2)
     _write_geojson(out / "changes.geojson", polygons, stack)
-    write_overlays(detector.overviews, out)
+    write_overlays(overlays, out)
     res = abs(stack.transform.a)
     report = {
         "inputs": [str(p) for p in paths], "method": config.method.value,
@@ -510,13 +520,14 @@ def _write_geojson(path: Path, polygons: list[dict], stack: Stack) -> None:
         tmp.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
 
 
-def write_overlays(overviews: list[tuple[np.ndarray, np.ndarray]], out: Path) -> None:
-    """``before.png`` and ``after.png`` (the first and last epochs' overviews) with the changes outlined."""
+def write_overlays(overlays: list[np.ndarray], out: Path) -> None:
+    """``before.png`` and ``after.png``: the first and last epochs (RGB thumbnails) with the
+    changes outlined in red."""
     with rasterio.open(out / "change.tif") as src:
-        mask = src.read(1, out_shape=overviews[0][0].shape[:2], resampling=Resampling.nearest) == 1
+        mask = src.read(1, out_shape=overlays[0].shape[:2], resampling=Resampling.nearest) == 1
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    for name, i in (("before.png", 0), ("after.png", len(overviews) - 1)):
-        image = cv2.cvtColor(overviews[i][0], cv2.COLOR_RGB2BGR)
+    for name, rgb in zip(("before.png", "after.png"), overlays):
+        image = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
         cv2.drawContours(image, contours, -1, (0, 0, 255), 2)
         cv2.imwrite(str(out / name), image)
 

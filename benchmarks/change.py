@@ -79,7 +79,8 @@ def benchmark_sets() -> dict[str, list]:
         sets["szada"] = [(szada / f"{i}/im1.png", szada / f"{i}/im2.png", szada / f"{i}/gt.png") for i in range(1, 8)]
     levir = DATA / "cd_levir_samples"
     if levir.is_dir():
-        sets["levir"] = [(p, levir / "B" / p.name, levir / "label" / p.name) for p in sorted((levir / "A").glob("*.png"))]
+        sets["levir"] = [(p, levir / "B" / p.name, levir / "label" / p.name) for p in sorted((levir / "A").glob("*.png"))
+                         if (levir / "label" / p.name).exists()]
     sar = DATA / "cd_sar_classic"
     if sar.is_dir():
         sets["sar"] = [(sar / f"{n}_1.bmp", sar / f"{n}_2.bmp", sar / f"{n}_gt.bmp")
