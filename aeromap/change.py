@@ -459,14 +459,15 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     windows = list(_windows(stack.shape, config.block))
     try:
         scale = min(1.0, OVERLAY_SIZE / max(stack.shape))
-        overlays = [np.zeros((round(stack.shape[0] * scale) + 1, round(stack.shape[1] * scale) + 1, 3), np.uint8)
+        overlays = [np.zeros((round(stack.shape[0] * scale), round(stack.shape[1] * scale), 3), np.uint8)
                     for _ in range(2)]
         with ThreadPoolExecutor(max_workers=2) as pool:    # OpenCV and numpy release the GIL
             results = pool.map(lambda w: detector.window_maps(w, scale), windows)
             for n, (window, (masks, valids, diffs, thumbs)) in enumerate(zip(windows, results)):
                 r, c = round(window.row_off * scale), round(window.col_off * scale)
                 for canvas, thumb in zip(overlays, thumbs):
-                    canvas[r:r + thumb.shape[0], c:c + thumb.shape[1]] = thumb
+                    part = canvas[r:r + thumb.shape[0], c:c + thumb.shape[1]]
+                    part[:] = thumb[: part.shape[0], : part.shape[1]]
                 final, valid = np.logical_and.reduce(masks), np.logical_and.reduce(valids)
                 _write_mask(writers[0], window, final, valid)
                 for w, m, v in zip(writers[1:], masks, valids):
