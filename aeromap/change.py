@@ -435,6 +435,17 @@ def _merge_polygons(parts: list[tuple], pixel_area: float) -> list[dict]:
     return whole
 
 
+def _ordered(pool: ThreadPoolExecutor, fn, items: list, ahead: int = 2):
+    """``pool.map(fn, items)`` with at most ``ahead`` results waiting: memory stays bounded
+    however many items there are."""
+    pending = [pool.submit(fn, item) for item in items[:ahead]]
+    for k in range(len(items)):
+        result = pending.pop(0).result()
+        if k + ahead < len(items):
+            pending.append(pool.submit(fn, items[k + ahead]))
+        yield result
+
+
 def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = ChangeConfig(),
                progress=None) -> dict:
     """Detect changes between ``paths`` (first = reference) and write OUT/change.tif,
@@ -462,7 +473,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
         overlays = [np.zeros((round(stack.shape[0] * scale), round(stack.shape[1] * scale), 3), np.uint8)
                     for _ in range(2)]
         with ThreadPoolExecutor(max_workers=2) as pool:    # OpenCV and numpy release the GIL
-            results = pool.map(lambda w: detector.window_maps(w, scale), windows)
+            results = _ordered(pool, lambda w: detector.window_maps(w, scale), windows)
             for n, (window, (masks, valids, diffs, thumbs)) in enumerate(zip(windows, results)):
                 r, c = round(window.row_off * scale), round(window.col_off * scale)
                 for canvas, thumb in zip(overlays, thumbs):
