@@ -18,7 +18,7 @@ from aeromap.errors import InputError
 from aeromap.geodesy import site_crs, world_to_lla
 from aeromap.ortho import Frame, ground_points
 from aeromap.photos import scan
-from aeromap.pipeline import frames_from_tags, takeoff_height
+from aeromap.poses import frames_from_tags, takeoff_height
 from aeromap.plan import to_site
 
 

@@ -188,7 +188,7 @@ class Aeromap:
 
     def __init__(self, images: Path, dem: Path, z_range: tuple[float, float]):
         from aeromap.geodesy import site_crs
-        from aeromap.pipeline import frames_from_tags, takeoff_height
+        from aeromap.poses import frames_from_tags, takeoff_height
         from aeromap.photos import scan
 
         t = time.perf_counter()

@@ -11,7 +11,8 @@ from aeromap.camera import load_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import site_crs
 from aeromap.photos import scan
-from aeromap.pipeline import MapConfig, poses_from_tags, run_map, takeoff_height
+from aeromap.pipeline import MapConfig, run_map
+from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import ground_displacement, measure_offsets
 from tests.conftest import SMALL_SURVEY, shared
 
