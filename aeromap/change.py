@@ -45,6 +45,7 @@ from sklearn.cluster import KMeans
 from sklearn.decomposition import PCA
 
 from aeromap.errors import InputError
+from aeromap.geodesy import geometry_to_lonlat
 from aeromap.rasters import atomic_path
 
 log = logging.getLogger(__name__)
@@ -519,10 +520,7 @@ def _write_geojson(path: Path, polygons: list[dict], stack: Stack) -> None:
 
     geometries = [p["geometry"] for p in polygons]
     if stack.crs is not None and geometries:
-        from pyproj import Transformer
-
-        to_lonlat = Transformer.from_crs(stack.crs, "EPSG:4326", always_xy=True)
-        geometries = shapely.transform(geometries, lambda xy: np.column_stack(to_lonlat.transform(xy[:, 0], xy[:, 1])))
+        geometries = geometry_to_lonlat(geometries, stack.crs)
     features = []
     for p, geom in zip(polygons, geometries):
         features.append({"type": "Feature", "geometry": shapely.geometry.mapping(geom),

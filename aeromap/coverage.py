@@ -15,11 +15,10 @@ import shapely
 from shapely.geometry import Polygon, mapping
 
 from aeromap.errors import InputError
-from aeromap.geodesy import site_crs, world_to_lla
+from aeromap.geodesy import geometry_to_lonlat, geometry_to_site, site_crs
 from aeromap.ortho import Frame, ground_points
 from aeromap.photos import scan
 from aeromap.poses import frames_from_tags, takeoff_height
-from aeromap.plan import to_site
 
 
 @dataclass(frozen=True)
@@ -91,21 +90,14 @@ def check_coverage(photos_dir, ground_height: float | None = None, area_lonlat=N
     overlaps = _neighbour_overlaps(frames, footprints)
     photos = [PhotoCoverage(f.name, fp, (f.pose.C[2] - z) / f.camera.fx, front, side)
               for f, fp, (front, side) in zip(frames, footprints, overlaps)]
-    area = to_site(area_lonlat, crs) if area_lonlat is not None else None
+    area = geometry_to_site(area_lonlat, crs) if area_lonlat is not None else None
     return photos, coverage_gaps(footprints, area), f"EPSG:{crs.to_epsg()}"
 
 
 def coverage_geojson(photos: list[PhotoCoverage], gaps: list[Polygon], crs: str) -> dict:
     """Footprints (with GSD and overlaps) and gaps as GeoJSON in lon/lat."""
-    from pyproj import CRS
-
-    site = CRS.from_user_input(crs)
-
     def lonlat(geom):
-        def to_lonlat(en):
-            lat, lon, _ = world_to_lla(site, np.vstack([en.T, np.zeros(len(en))]))
-            return np.column_stack([lon, lat])
-        return mapping(shapely.transform(geom, to_lonlat))
+        return mapping(geometry_to_lonlat(geom, crs))
 
     features = [{"type": "Feature", "geometry": lonlat(p.footprint),
                  "properties": {"kind": "footprint", "image": p.image, "gsd_cm": round(p.gsd_m * 100, 3),

@@ -108,3 +108,18 @@ def R_wc_to_opk(R_wc: np.ndarray) -> tuple[float, float, float]:
     omega = np.arctan2(-R[1, 2], R[2, 2])
     kappa = np.arctan2(-R[0, 1], R[0, 0])
     return tuple(float(v) for v in np.degrees([omega, phi, kappa]))
+
+
+def geometry_to_site(geometry, crs: CRS):
+    """A shapely geometry in lon/lat (degrees) → the same geometry in ``crs`` (metres)."""
+    import shapely
+
+    return shapely.transform(geometry, lambda lonlat: lla_to_world(crs, lonlat[:, 1], lonlat[:, 0], 0.0)[:2].T)
+
+
+def geometry_to_lonlat(geometry, crs: CRS):
+    """A shapely geometry (or array of them) in ``crs`` → lon/lat (degrees)."""
+    import shapely
+
+    transformer = _transformer(CRS.from_user_input(crs), WGS84)
+    return shapely.transform(geometry, lambda xy: np.column_stack(transformer.transform(xy[:, 0], xy[:, 1])))

@@ -23,7 +23,7 @@ from shapely import affinity
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box, mapping, shape
 
 from aeromap.errors import InputError
-from aeromap.geodesy import grid_convergence, lla_to_world, utm_crs, world_to_lla
+from aeromap.geodesy import geometry_to_site, grid_convergence, utm_crs, world_to_lla
 from aeromap.rasters import atomic_path
 
 #: Known drone cameras: sensor width (mm), focal length (mm), image width × height (px).
@@ -178,11 +178,6 @@ def read_area(path: str | Path) -> Polygon | MultiPolygon:
     return area
 
 
-def to_site(area_lonlat, crs) -> Polygon | MultiPolygon:
-    """Lon/lat geometry → the same geometry in the site CRS (metres)."""
-    return shapely.transform(area_lonlat, lambda lonlat: lla_to_world(crs, lonlat[:, 1], lonlat[:, 0], 0.0)[:2].T)
-
-
 def longest_axis_angle(area) -> float:
     """Direction (degrees, counter-clockwise from east) of the minimum rotated rectangle's long side."""
     rect = np.asarray(area.minimum_rotated_rectangle.exterior.coords)[:3]
@@ -197,7 +192,7 @@ def longest_axis_angle(area) -> float:
 def plan_survey(area_lonlat, camera: CameraSpec, spec: PlanSpec) -> Plan:
     """Plan the lawnmower survey of ``area_lonlat`` (shapely, lon/lat) and split it into flights."""
     crs = utm_crs(area_lonlat.centroid.y, area_lonlat.centroid.x)
-    area = to_site(area_lonlat, crs)
+    area = geometry_to_site(area_lonlat, crs)
     across, along = camera.footprint(spec.altitude)
     spacing, step = across * (1 - spec.side), along * (1 - spec.front)
     angle = longest_axis_angle(area)
