@@ -16,7 +16,7 @@ from shapely.geometry import Polygon, mapping
 
 from aeromap.errors import InputError
 from aeromap.geodesy import geometry_to_lonlat, geometry_to_site, site_crs
-from aeromap.ortho import Frame, ground_points
+from aeromap.ortho import Frame, border_pixels, ground_points
 from aeromap.photos import scan
 from aeromap.poses import frames_from_tags, takeoff_height
 
@@ -34,11 +34,7 @@ class PhotoCoverage:
 
 def footprint_polygon(frame: Frame, z: float, samples: int = 8) -> Polygon:
     """The photo's border cast onto the plane of height ``z``: a polygon in the site CRS."""
-    cam = frame.camera
-    t = np.linspace(0, 1, samples, endpoint=False)
-    w, h = cam.width - 1.0, cam.height - 1.0
-    border = np.hstack([[t * w, 0 * t], [0 * t + w, t * h], [w - t * w, 0 * t + h], [0 * t, h - t * h]])
-    return Polygon(ground_points(cam, frame.pose, border, z)[:2].T)
+    return Polygon(ground_points(frame.camera, frame.pose, border_pixels(frame.camera, samples), z)[:2].T)
 
 
 def _neighbour_overlaps(frames: list[Frame], footprints: list[Polygon]) -> list[tuple[float, float]]:

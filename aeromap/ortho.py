@@ -161,13 +161,17 @@ def ground_points(camera: Camera, pose: Pose, ji: np.ndarray, z: float) -> np.nd
     return np.vstack([pose.C[0] + t * d[0], pose.C[1] + t * d[1], np.full(d.shape[1], z)])
 
 
+def border_pixels(camera: Camera, samples: int = 8) -> np.ndarray:
+    """``samples`` pixels along each side of the photo, clockwise from the top-left: ``ji`` (2, 4·samples)."""
+    t = np.linspace(0, 1, samples, endpoint=False)
+    w, h = camera.width - 1.0, camera.height - 1.0
+    return np.hstack([[t * w, 0 * t], [0 * t + w, t * h], [w - t * w, 0 * t + h], [0 * t, h - t * h]])
+
+
 def footprint(frame: Frame, z_min: float, z_max: float) -> tuple[float, float, float, float]:
     """Bounds (w, s, e, n) of the ground the photo sees between heights ``z_min`` and ``z_max``."""
-    cam = frame.camera
-    t = np.linspace(0, 1, 9)
-    w, h = cam.width - 1.0, cam.height - 1.0
-    border = np.hstack([[t * w, 0 * t], [t * w, 0 * t + h], [0 * t, t * h], [0 * t + w, t * h]])
-    pts = np.hstack([ground_points(cam, frame.pose, border, z) for z in (z_min, z_max)])
+    border = border_pixels(frame.camera)
+    pts = np.hstack([ground_points(frame.camera, frame.pose, border, z) for z in (z_min, z_max)])
     return float(pts[0].min()), float(pts[1].min()), float(pts[0].max()), float(pts[1].max())
 
 

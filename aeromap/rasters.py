@@ -116,13 +116,8 @@ def write_heights(path, heights: np.ndarray, grid: Grid) -> None:
 
 def write_rgb(path, rgb: np.ndarray, grid: Grid) -> None:
     """Write a (rows, cols, 3) uint8 image as a tiled GeoTIFF."""
-    with atomic_path(path) as tmp:
-        with rasterio.open(
-            tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=3,
-            dtype="uint8", crs=grid.crs, transform=grid.transform, photometric="RGB",
-            tiled=True, blockxsize=256, blockysize=256, compress="deflate",
-        ) as dst:
-            dst.write(np.moveaxis(rgb, 2, 0))
+    with atomic_path(path) as tmp, open_rgba(tmp, grid, "deflate", bands=3) as dst:
+        dst.write(np.moveaxis(rgb, 2, 0))
 
 
 def open_rgba(path, grid: Grid, compress: str | None = None, bands: int = 4):
