@@ -167,25 +167,33 @@ def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: f
 @main.command("map")
 @click.argument("photos_dir", type=click.Path(path_type=Path))
 @click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
-@click.option("--mode", type=click.Choice(["quick", "fast"]), default="quick", show_default=True,
-              help="quick (= fast): poses from the photos' GPS/IMU tags over a DEM or a level plane.")
+@click.option("--mode", type=click.Choice(["full", "quick", "fast"]), default="full", show_default=True,
+              help="full: tie points, bundle adjustment with GPS priors, fitted DTM, seamless blend; "
+                   "quick (= fast): poses from the photos' GPS/IMU tags over a DEM or a level plane.")
 @click.option("--resolution", type=float, help="Output pixel size in metres (default: the photos' GSD).")
 @click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
 @click.option("--cameras", type=click.Path(path_type=Path), help="Poses and cameras from a cameras.json.")
+@click.option("--resume", is_flag=True, help="Keep the stages a previous run into OUT finished.")
+@click.option("--scheduler", help="Where per-photo work runs: local (default), serial, dask, "
+                                  "or a Dask scheduler address (tcp://host:8786).")
+@click.option("--workers", type=int, help="Worker processes (default: all cores).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @friendly_errors
 def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, ground_height, cameras,
-                quiet: bool) -> None:
+                resume: bool, scheduler, workers, quiet: bool) -> None:
     """Map the photos in PHOTOS_DIR into an orthophoto in OUT.
 
     \b
     Writes orthophoto.tif (COG, RGBA), dtm.tif, cameras.json and report.json.
-    Example:  aeromap map flight1/ -o flight1_map --resolution 0.05
+    Examples:  aeromap map flight1/ -o flight1_map --resolution 0.05
+               aeromap map flight1/ -o flight1_map --resume       (after a stop)
+               aeromap map flight1/ -o flight1_map --scheduler tcp://10.0.0.5:8786
     """
     from aeromap.pipeline import MapConfig, Mode, run_map
 
-    config = MapConfig(Mode(mode), resolution, dem, ground_height, cameras)
+    config = MapConfig(Mode(mode), resolution, dem, ground_height, cameras, resume=resume,
+                       scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)

@@ -1,7 +1,12 @@
 """The stages of ``aeromap map``, each reading from and writing to the :class:`Project`.
 
+Full mode (the default): tie points and a GPS-prior bundle adjustment (:mod:`aeromap.sfm`), a DTM
+fitted under the sparse points (or a given DEM), and the seamless mosaic of :mod:`aeromap.mosaic`.
 Quick mode: poses straight from the photos' GPS/IMU tags (or a ``cameras.json``), terrain from a
-DEM or a level plane at the take-off height, the nearest-to-nadir mosaic written as a COG.
+DEM or a level plane at the take-off height, the nearest-to-nadir mosaic.
+
+Every stage leaves its artefact in the project; with ``resume`` the finished ones are read back
+instead of being run again.
 """
 
 from __future__ import annotations
@@ -9,23 +14,30 @@ from __future__ import annotations
 import enum
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from pyproj import CRS
 
-from aeromap.camera import save_cameras
+from aeromap.camera import load_cameras, save_cameras
 from aeromap.errors import AeromapError, InputError
 from aeromap.geodesy import site_crs
-from aeromap.ortho import Frame, orthomosaic, seen_bounds
+from aeromap.execute import Executor, make_executor
+from aeromap.mosaic import BlendConfig, blended_mosaic
+from aeromap.ortho import Frame, footprint, orthomosaic, seen_bounds
 from aeromap.photos import Rejected, scan
 from aeromap.poses import frames_from_file, frames_from_tags, takeoff_height
 from aeromap.project import Project
-from aeromap.rasters import Grid, write_heights
-from aeromap.terrain import Terrain
+from aeromap.rasters import Grid, atomic_path, write_heights
+from aeromap.sfm import Prior, SfmConfig, reconstruct
+from aeromap.terrain import Terrain, fit_dtm
 
 log = logging.getLogger(__name__)
+
+
+def _ignore(done: int, total: int) -> None:
+    """A progress callback that shows nothing."""
 
 Progress = Callable[[str, int, int], None]
 
@@ -33,6 +45,7 @@ Progress = Callable[[str, int, int], None]
 class Mode(str, enum.Enum):
     """How poses and terrain are obtained."""
 
+    FULL = "full"     # bundle adjustment, fitted DTM, seamlines and multiband blending
     QUICK = "quick"   # tags only (also accepted as "fast")
 
     @classmethod
@@ -44,14 +57,19 @@ class Mode(str, enum.Enum):
 class MapConfig:
     """Options of ``aeromap map``."""
 
-    mode: Mode = Mode.QUICK
+    mode: Mode = Mode.FULL
     resolution: float | None = None     # output pixel size in metres; default: the photos' GSD
     dem: Path | None = None             # terrain heights (any CRS); default: a level plane
     ground_height: float | None = None  # that plane's height, for photos without relative altitude
     cameras: Path | None = None         # poses and cameras from a cameras.json instead of the tags
-    feather_px: float = 12.0            # width of the blend across seams, output pixels
+    feather_px: float = 12.0            # width of the blend across seams, output pixels (quick mode)
     block: int = 1024                   # output window size, pixels (bounds memory)
     cache_mb: float = 1500.0            # decoded photos kept in memory
+    sfm: SfmConfig = SfmConfig()        # tie points and adjustment (full mode)
+    blend: BlendConfig = BlendConfig()  # seamlines, gains and multiband blending (full mode)
+    scheduler: str | None = None        # where per-photo work runs (see aeromap.execute)
+    workers: int | None = None          # how many workers (default: all cores)
+    resume: bool = False                # read back the stages a previous run finished
 
     def check(self) -> None:
         """Fail before any work if a named input file is missing or an option is out of range."""
@@ -82,19 +100,22 @@ def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height:
 def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress | None = None) -> dict:
     """Map the photos in ``photos_dir`` into the folder ``out``; returns the report (also written).
 
-    If a stage fails, ``report.json`` still records the error and the stages that ran.
+    If a stage fails, ``report.json`` still records the error and the stages that ran, and the
+    finished stages' artefacts stay for ``resume``.
     """
     config.check()
-    project = Project(out)
+    project = Project(out, resume=config.resume)
     try:
-        return _run_stages(project, photos_dir, config, progress)
+        with make_executor(config.scheduler, config.workers) as executor:
+            return _run_stages(project, photos_dir, config, executor, progress)
     except AeromapError as exc:
         project.write_report({"error": str(exc)})
         raise
 
 
-def _run_stages(project: Project, photos_dir, config: MapConfig, progress: Progress | None) -> dict:
-    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
+def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Executor,
+                progress: Progress | None) -> dict:
+    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: _ignore)
 
     with project.stage("photos") as info:
         found = scan(photos_dir, require_gps=True, progress=tick("photos"))
@@ -113,23 +134,30 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, progress: Progr
         if not frames:
             raise InputError(f"{photos_dir}: no photo could be placed ({len(rejected)} rejected)")
         info.update(frames=len(frames), source=str(config.cameras or "tags"))
+    epsg = f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.to_wkt()
 
-    with project.stage("terrain") as info:
-        plane = config.ground_height if config.ground_height is not None else takeoff
-        terrain = load_terrain(config, crs, frames, plane)
-        grid, gsd = output_grid(frames, terrain, config.resolution)
-        dtm_grid = Grid.covering(crs, grid.bounds, max(10 * grid.res, 0.5))
-        write_heights(project.dtm, terrain.sample(dtm_grid), dtm_grid)
-        info.update(source=str(config.dem or f"level plane at {plane:.2f} m"), dtm_res_m=dtm_grid.res)
+    points, rms = None, None
+    if config.mode is Mode.FULL and config.cameras is None:
+        priors = {p.name: Prior.of(p, config.sfm) for p in found.photos}
+        frames, points, adjusted = _adjust(project, frames, priors, config, executor, epsg, takeoff, tick)
+        rejected += [Rejected(r["image"], r["reason"]) for r in adjusted["rejected"]]
+        rms = adjusted["reprojection_rms_px"]
 
-    with project.stage("ortho") as info:
-        info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
-                                config.block, tick("ortho"), config.cache_mb))
-        unusable = {item["image"] for item in info["unusable"]}
-        rejected += [Rejected(item["image"], item["reason"]) for item in info["unusable"]]
+    terrain, grid, gsd = _terrain(project, config, crs, frames, points, takeoff)
+
+    if not project.finished("ortho"):
+        with project.stage("ortho") as info:
+            if config.mode is Mode.FULL:
+                info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd,
+                                           replace(config.blend, block=config.block), tick("ortho"),
+                                           config.cache_mb))
+            else:
+                info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
+                                        config.block, tick("ortho"), config.cache_mb))
+    unusable = {item["image"]: item["reason"] for item in project.stages["ortho"]["unusable"]}
+    rejected += [Rejected(name, reason) for name, reason in unusable.items()]
 
     used = [f for f in frames if f.name not in unusable]
-    epsg = f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.to_wkt()
     save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in used])
     return project.write_report({
         "mode": config.mode.value,
@@ -137,12 +165,63 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, progress: Progr
         "photos_total": len(found.photos) + len(found.rejected),
         "photos_used": len(used),
         "photos_rejected": [{"image": r.image, "reason": r.reason} for r in rejected],
-        "reprojection_rms_px": None,
+        "reprojection_rms_px": rms,
         "gsd_m": gsd,
         "resolution_m": grid.res,
         "extent": list(grid.bounds),
         "size_px": list(grid.shape),
     })
+
+
+def _adjust(project: Project, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
+            executor: Executor, epsg: str, takeoff: float | None, tick) -> tuple[list[Frame], np.ndarray, dict]:
+    """The ``sfm`` stage: adjusted frames, sparse points (3, N) and the stage's report."""
+    if project.finished("sfm"):
+        _, known = load_cameras(project.cameras)
+        frames = [replace(f, camera=known[f.name][0], pose=known[f.name][1]) for f in frames if f.name in known]
+        return frames, np.load(project.points), project.stages["sfm"]
+    with project.stage("sfm") as info:
+        rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
+                          progress=lambda stage, i, n: tick(stage)(i, n))
+        save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in rec.frames])
+        with atomic_path(project.points) as tmp, open(tmp, "wb") as fh:
+            np.save(fh, rec.xyz)
+        info.update(rec.report)
+    return rec.frames, rec.xyz, info
+
+
+def _terrain(project: Project, config: MapConfig, crs: CRS, frames: list[Frame], points: np.ndarray | None,
+             takeoff: float | None) -> tuple[Terrain, Grid, float]:
+    """The ``terrain`` stage: the DEM, the DTM fitted under ``points``, or a level plane; writes
+    ``dtm.tif``. Returns the terrain, the mosaic's grid and the photos' GSD."""
+    if project.finished("terrain"):
+        terrain = Terrain.from_dem(project.dtm, crs)
+        return (terrain, *output_grid(frames, terrain, config.resolution))
+    with project.stage("terrain") as info:
+        if config.dem is None and points is not None:
+            terrain, fit = fitted_terrain(frames, points, crs)
+            info.update(source="sparse points", **fit)
+            write_heights(project.dtm, terrain.heights, terrain.grid)
+            grid, gsd = output_grid(frames, terrain, config.resolution)
+        else:
+            plane = config.ground_height if config.ground_height is not None else takeoff
+            terrain = load_terrain(config, crs, frames, plane)
+            grid, gsd = output_grid(frames, terrain, config.resolution)
+            dtm_grid = Grid.covering(crs, grid.bounds, max(10 * grid.res, 0.5))
+            write_heights(project.dtm, terrain.sample(dtm_grid), dtm_grid)
+            info.update(source=str(config.dem or f"level plane at {plane:.2f} m"), dtm_res_m=dtm_grid.res)
+    return terrain, grid, gsd
+
+
+def fitted_terrain(frames: list[Frame], points: np.ndarray, crs: CRS) -> tuple[Terrain, dict]:
+    """A DTM under the sparse ``points`` (3, N) covering every photo's footprint at their median
+    height, its cells about 1.5 × the points' mean spacing (0.5–5 m)."""
+    z = float(np.median(points[2]))
+    boxes = np.array([footprint(f, z, z) for f in frames])
+    bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
+    area = (bounds[2] - bounds[0]) * (bounds[3] - bounds[1])
+    res = float(np.clip(1.5 * np.sqrt(area / max(points.shape[1], 1)), 0.5, 5.0))
+    return fit_dtm(points, crs, round(res, 2), bounds)
 
 
 def output_grid(frames: list[Frame], terrain: Terrain, resolution: float | None) -> tuple[Grid, float]:

@@ -1,10 +1,15 @@
-"""The project folder: the one place that knows where each artefact lives, and stage reports."""
+"""The project folder: the one place that knows where each artefact lives, stage reports, resume.
+
+A stage that finishes records its report in ``stages/NAME.json`` after its artefacts are written;
+a resumed project reads those back, so only the stages that never finished run again.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
 import os
+import shutil
 import threading
 import time
 from collections.abc import Iterator
@@ -47,15 +52,28 @@ class _PeakSampler(threading.Thread):
 class Project:
     """An output folder of ``aeromap map``: artefact paths, stage reports, the final report."""
 
-    def __init__(self, root: str | os.PathLike):
+    def __init__(self, root: str | os.PathLike, resume: bool = False):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.stages: dict[str, dict] = {}
+        if resume:
+            for path in sorted(self.stage_dir.glob("*.json")):
+                self.stages[path.stem] = {**json.loads(path.read_text()), "resumed": True}
+        else:
+            shutil.rmtree(self.stage_dir, ignore_errors=True)
+            shutil.rmtree(self.sfm_dir, ignore_errors=True)
 
     orthophoto = property(lambda self: self.root / "orthophoto.tif")
     dtm = property(lambda self: self.root / "dtm.tif")
     cameras = property(lambda self: self.root / "cameras.json")
     report_path = property(lambda self: self.root / "report.json")
+    sfm_dir = property(lambda self: self.root / "sfm")
+    points = property(lambda self: self.root / "sfm" / "points.npy")
+    stage_dir = property(lambda self: self.root / "stages")
+
+    def finished(self, name: str) -> bool:
+        """Whether stage ``name`` finished in an earlier run that is being resumed."""
+        return self.stages.get(name, {}).get("resumed", False)
 
     @contextmanager
     def stage(self, name: str) -> Iterator[dict]:
@@ -72,6 +90,7 @@ class Project:
             info["peak_mb"] = round(sampler.stop(), 1)
             self.stages[name] = info
             log.info("stage %s: %.1f s, peak %.0f MB", name, info["seconds"], info["peak_mb"])
+        self.write_json(self.stage_dir / f"{name}.json", info)
 
     def write_json(self, path: Path, data: dict) -> None:
         """Write ``data`` as JSON atomically."""

@@ -32,6 +32,10 @@ from aeromap.ortho import Frame, footprint
 
 log = logging.getLogger(__name__)
 
+
+def _ignore(done: int, total: int) -> None:
+    """A progress callback that shows nothing."""
+
 #: COLMAP's pixel-centre convention minus OpenCV's (pixels).
 COLMAP_SHIFT = 0.5
 
@@ -42,14 +46,32 @@ Progress = Callable[[int, int], None]
 class SfmConfig:
     """Options of the tie-point and adjustment stages."""
 
-    reduction: int = 2              # features are found at 1/reduction of the photo size (1, 2, 4)
+    feature_width: int = 1500       # features are found on the photos halved until this wide or less
     max_features: int = 8000        # per photo, the largest-scale ones (fine texture is noisier)
     contrast: float = 0.01          # SIFT contrast threshold (OpenCV's default 0.04 misses sand, crops)
     neighbours: int = 10            # pair each photo with at most this many GPS neighbours
     gps_sigma_h: float = 2.0        # GPS accuracy, horizontal, metres (1 sigma)
-    gps_sigma_v: float = 3.0        # vertical
+    gps_sigma_v: float = 3.0        # GPS altitude
+    baro_sigma: float = 0.5         # take-off height + barometric relative altitude
+    attitude_sigma: float = 2.0     # gimbal/IMU angles, degrees
     max_error_px: float = 1.5       # observations farther than this from their point are outliers
     refine_focal: bool = False      # self-calibrate the focal length too (needs relief or obliques)
+
+
+@dataclass(frozen=True)
+class Prior:
+    """What the tags say of one photo's pose, with their accuracy (1 sigma): horizontal and
+    vertical position (m), attitude (degrees; None when the photo carries no attitude)."""
+
+    sigma_h: float
+    sigma_v: float
+    sigma_attitude: float | None
+
+    @classmethod
+    def of(cls, photo, config: SfmConfig) -> "Prior":
+        """The prior of a :class:`~aeromap.photos.Photo`: barometric heights where it has them."""
+        return cls(config.gps_sigma_h, config.baro_sigma if photo.relative_alt is not None else config.gps_sigma_v,
+                   config.attitude_sigma if photo.gimbal is not None else None)
 
 
 @dataclass
@@ -73,6 +95,15 @@ class Reconstruction:
 
 
 # ------------------------------------------------------------------------------------ features
+
+
+def feature_reduction(width: int, feature_width: int) -> int:
+    """The decode reduction (1, 2 or 4) that brings a photo ``width`` px wide closest to, but
+    not below, ``feature_width``."""
+    reduction = 1
+    while reduction < 4 and width / (2 * reduction) >= feature_width:
+        reduction *= 2
+    return reduction
 
 
 def extract_features(path: Path, reduction: int = 2, max_features: int = 8000,
@@ -138,10 +169,9 @@ class Database:
         self.path = path
         self.db = pycolmap.Database.open(str(path))
 
-    def add_photos(self, frames: list[Frame], origin: np.ndarray, sigma_h: float, sigma_v: float) -> dict[str, int]:
+    def add_photos(self, frames: list[Frame], origin: np.ndarray, priors: dict[str, Prior]) -> dict[str, int]:
         """Write cameras, rigs, frames, images and pose priors; returns ``{photo name: image id}``."""
         sensors: dict[Camera, tuple[pycolmap.sensor_t, int]] = {}
-        cov = np.diag([sigma_h ** 2, sigma_h ** 2, sigma_v ** 2])
         ids = {}
         for f in frames:
             if f.camera not in sensors:
@@ -157,8 +187,10 @@ class Database:
             frame.rig_id = rig_id
             frame.add_data_id(data)
             self.db.write_frame(frame)
+            prior = priors[f.name]
             self.db.write_pose_prior(pycolmap.PosePrior(
-                position=f.pose.C - origin, position_covariance=cov,
+                position=f.pose.C - origin,
+                position_covariance=np.diag([prior.sigma_h ** 2, prior.sigma_h ** 2, prior.sigma_v ** 2]),
                 coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN, corr_data_id=data))
             ids[f.name] = image_id
         return ids
@@ -187,10 +219,12 @@ class Database:
 # -------------------------------------------------------------------------------- reconstruct
 
 
-def reconstruct(frames: list[Frame], workdir: Path, config: SfmConfig = SfmConfig(), executor=None,
-                ground: float | None = None, progress: Callable[[str, int, int], None] | None = None
-                ) -> Reconstruction:
-    """Tie points, incremental mapping and the final adjustment of ``frames`` (poses from tags).
+def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, config: SfmConfig = SfmConfig(),
+                executor=None, ground: float | None = None,
+                progress: Callable[[str, int, int], None] | None = None) -> Reconstruction:
+    """Tie points, incremental mapping and the final adjustment of ``frames`` (poses from tags,
+    ``priors`` their accuracy by photo name); the result is put on the datum that the tagged
+    positions and attitudes give together (:func:`fuse_datum`).
 
     Work is kept in ``workdir`` (``database.db``, ``sparse/``): a run that stops resumes from the
     photos whose features are stored and from a finished mapping. Photos that match nothing or
@@ -198,42 +232,45 @@ def reconstruct(frames: list[Frame], workdir: Path, config: SfmConfig = SfmConfi
     """
     workdir.mkdir(parents=True, exist_ok=True)
     origin = np.round(np.mean([f.pose.C for f in frames], axis=0))
-    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
+    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: _ignore)
     db = Database(workdir / "database.db")
     try:
-        ids = _prepare(db, frames, origin, config)
+        ids = _prepare(db, frames, origin, priors)
         _extract(db, frames, ids, config, executor, tick("features"))
         pairs = select_pairs(frames, config.neighbours, ground)
         matched = _match(db, frames, pairs, workdir, tick("matching"))
-        priors = db.pose_priors()
+        gps = db.pose_priors()
     finally:
         db.close()
     rec = _map(workdir, frames[0].path.parent)
-    adjustment = adjust(rec, priors, config)
+    adjustment = adjust(rec, gps, config)
     by_name = {f.name: f for f in frames}
     adjusted = to_frames(rec, by_name, origin)
     xyz, errors = sparse_points(rec, origin)
+    move = fuse_datum(adjusted, by_name, priors)
+    adjusted, xyz = [move.frame(f) for f in adjusted], move.points(xyz)
     report = {"pairs": len(pairs), "registered": len(adjusted), "points": int(xyz.shape[1]),
-              **adjustment, **gps_residuals(adjusted, by_name),
+              **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": move.degrees,
               "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()})}
     return Reconstruction(adjusted, xyz, errors, report)
 
 
-def _prepare(db: Database, frames: list[Frame], origin: np.ndarray, config: SfmConfig) -> dict[str, int]:
+def _prepare(db: Database, frames: list[Frame], origin: np.ndarray, priors: dict[str, Prior]) -> dict[str, int]:
     """Image ids of the photos, writing them into a new database (an existing one is reused)."""
     existing = {image.name: image.image_id for image in db.db.read_all_images()}
     if existing:
         if set(existing) != {f.name for f in frames}:
             raise ReconstructionError(f"{db.path} holds other photos: remove it to start again")
         return existing
-    return db.add_photos(frames, origin, config.gps_sigma_h, config.gps_sigma_v)
+    return db.add_photos(frames, origin, priors)
 
 
 def _extract(db: Database, frames: list[Frame], ids: dict[str, int], config: SfmConfig, executor,
              progress: Progress) -> None:
     """Features of every photo not yet in the database, written as each one arrives."""
     todo = [f for f in frames if not db.db.exists_keypoints(ids[f.name])]
-    args = [(f.path, config.reduction, config.max_features, config.contrast) for f in todo]
+    args = [(f.path, feature_reduction(f.camera.width, config.feature_width), config.max_features,
+             config.contrast) for f in todo]
     results = executor.map(_extract_task, args) if executor is not None else map(_extract_task, args)
     done = len(frames) - len(todo)
     for frame, features in zip(todo, results):
@@ -273,6 +310,8 @@ def _map(workdir: Path, image_dir: Path) -> pycolmap.Reconstruction:
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
         options.extract_colors = False
+        options.ba_global_frames_ratio = options.ba_global_points_ratio = 1.4   # fewer global
+        options.ba_global_max_refinements, options.ba_local_max_refinements = 2, 1  # adjustments
         models = pycolmap.incremental_mapping(str(workdir / "database.db"), str(image_dir),
                                               str(workdir / "sparse"), options)
         if not models:
@@ -293,9 +332,8 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dic
     options.refine_extra_params = True
     options.print_summary = False
     observations = rec.compute_num_observations()
-    for threshold in (None, 2 * config.max_error_px, config.max_error_px):
-        if threshold is not None:
-            pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
+    for threshold in (2 * config.max_error_px, config.max_error_px):
+        pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
         bundle = pycolmap.BundleAdjustmentConfig()
         for image_id in rec.reg_image_ids():
             bundle.add_image(image_id)
@@ -304,6 +342,98 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dic
     return {"observations": rec.compute_num_observations(),
             "observations_dropped": observations - rec.compute_num_observations(),
             "reprojection_rms_px": round(float(np.sqrt(np.mean(np.square(_residuals(rec))))), 4)}
+
+
+# -------------------------------------------------------------------------------------- datum
+
+
+@dataclass(frozen=True)
+class RigidMove:
+    """A small rigid motion of the whole block: ``x → R (x − centre) + centre + t`` (site CRS)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    centre: np.ndarray
+
+    @property
+    def degrees(self) -> float:
+        return round(float(np.degrees(np.linalg.norm(cv2.Rodrigues(self.R)[0]))), 4)
+
+    def points(self, xyz: np.ndarray) -> np.ndarray:
+        """Moved points, (3, N)."""
+        return self.R @ (xyz - self.centre[:, None]) + (self.centre + self.t)[:, None]
+
+    def frame(self, f: Frame) -> Frame:
+        C = self.points(f.pose.C[:, None])[:, 0]
+        return replace(f, pose=Pose(C, self.R @ f.pose.R_wc))
+
+
+def fuse_datum(adjusted: list[Frame], tagged: dict[str, Frame], priors: dict[str, Prior]) -> RigidMove:
+    """The rigid motion of the adjusted block that best agrees with the tags' positions and, where
+    photos carry them, attitudes, each weighted by its accuracy.
+
+    The bundle adjustment fixes the block's shape; its placement (3 rotations, 3 translations)
+    rests on the GPS alone, whose noise turns a block by about σ / (√n × its size). The attitudes
+    are a second, independent measure of the rotation. Linearised about the adjusted block:
+    minimise Σ |ω × r_i + t − (G_i − C_i)|²_Σi + Σ |ω − ω_i|² / σa² over (ω, t), with
+    r_i = C_i − centroid and ω_i the rotation vector of R_tag,i R_i^T.
+
+    Attitudes more than :data:`ATTITUDE_GATE_DEG` from the block's are outliers (a yaw tag off by
+    180°); an axis on which the attitudes' mean disagrees with the GPS's rotation by more than
+    :data:`ATTITUDE_AGREEMENT_SIGMA` (a compass bias, say) keeps the GPS's alone.
+    """
+    C = np.array([f.pose.C for f in adjusted])
+    centre = C.mean(axis=0)
+    normal, rhs = np.zeros((6, 6)), np.zeros(6)
+    for f, r in zip(adjusted, C - centre):
+        prior = priors[f.name]
+        weight = np.diag([prior.sigma_h ** -2, prior.sigma_h ** -2, prior.sigma_v ** -2])
+        J = np.hstack([-_skew(r), np.eye(3)])
+        normal += J.T @ weight @ J
+        rhs += J.T @ weight @ (tagged[f.name].pose.C - f.pose.C)
+    omega_gps = np.linalg.lstsq(normal, rhs, rcond=None)[0][:3]
+    info, omega = _attitude_rotation(adjusted, tagged, priors)
+    if info is not None:
+        cov_gps = np.diag(np.linalg.pinv(normal))[:3]
+        agree = np.abs(omega - omega_gps) <= ATTITUDE_AGREEMENT_SIGMA * np.sqrt(cov_gps + 1 / info)
+        normal[:3, :3] += np.diag(np.where(agree, info, 0.0))
+        rhs[:3] += np.where(agree, info * omega, 0.0)
+    x = np.linalg.lstsq(normal, rhs, rcond=None)[0]
+    return RigidMove(cv2.Rodrigues(x[:3])[0], x[3:], centre)
+
+
+#: Photos whose attitude tag is farther than this from the adjusted attitude are left out (degrees).
+ATTITUDE_GATE_DEG = 10.0
+
+#: An axis of the attitudes' rotation is used only if it agrees with the GPS's within this many
+#: sigma. Strict on purpose: a biased compass that gets in turns the whole map, while leaving a
+#: good one out only costs the precision the GPS alone gives.
+ATTITUDE_AGREEMENT_SIGMA = 2.0
+
+
+def _attitude_rotation(adjusted: list[Frame], tagged: dict[str, Frame], priors: dict[str, Prior]
+                       ) -> tuple[np.ndarray | None, np.ndarray]:
+    """The block rotation that the attitude tags say (rotation vector (3,), world frame) and its
+    information per axis (3,), 1 / variance of the mean of the photos' rotations, taking the
+    larger of the tags' stated and observed scatter: ``(None, 0)`` without usable attitudes."""
+    sigmas, omegas = [], []
+    for f in adjusted:
+        sigma = priors[f.name].sigma_attitude
+        if sigma is None:
+            continue
+        w = cv2.Rodrigues(tagged[f.name].pose.R_wc @ f.pose.R_wc.T)[0].ravel()
+        if np.degrees(np.linalg.norm(w)) <= ATTITUDE_GATE_DEG:
+            sigmas.append(np.radians(sigma))
+            omegas.append(w)
+    if len(omegas) < 3:
+        return None, np.zeros(3)
+    omegas = np.array(omegas)
+    variance = np.maximum(np.mean(np.square(sigmas)), omegas.var(axis=0, ddof=1))
+    return len(omegas) / variance, omegas.mean(axis=0)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 # ------------------------------------------------------------------------------------ results

@@ -32,7 +32,7 @@ def test_photos_table_names_skipped_files(runner, small_survey, tmp_path):
 
 def test_map_writes_outputs_and_summary(runner, small_survey, tmp_path):
     result = runner.invoke(main, ["map", str(small_survey / "images"), "-o", str(tmp_path), "--quiet",
-                                  "--resolution", "0.25"])
+                                  "--resolution", "0.25", "--mode", "quick"])
     assert result.exit_code == 0, result.output
     assert "orthophoto.tif" in result.stdout and "8 used of 8" in result.stdout
     assert {"orthophoto.tif", "dtm.tif", "cameras.json", "report.json"} <= {p.name for p in tmp_path.iterdir()}
@@ -60,10 +60,10 @@ def test_ground_height_needed_without_relative_altitude(runner, small_survey, tm
     for name in ("SIM_0001.JPG", "SIM_0002.JPG"):
         with Image.open(small_survey / "images" / name) as im:   # keep EXIF GPS, drop the XMP
             im.save(tmp_path / name, exif=im.getexif())
-    result = runner.invoke(main, ["map", str(tmp_path), "-o", str(tmp_path / "out")])
+    result = runner.invoke(main, ["map", str(tmp_path), "-o", str(tmp_path / "out"), "--mode", "quick"])
     assert result.exit_code == 1 and "--ground-height" in result.stderr
     result = runner.invoke(main, ["map", str(tmp_path), "-o", str(tmp_path / "out"), "--quiet",
-                                  "--ground-height", "420", "--resolution", "0.3"])
+                                  "--ground-height", "420", "--resolution", "0.3", "--mode", "quick"])
     assert result.exit_code == 0, result.output
 
 
@@ -87,9 +87,9 @@ def test_a_dem_that_misses_the_photos_or_lacks_a_crs(runner, small_survey, tmp_p
     with rasterio.open(tmp_path / "nocrs.tif", "w", transform=from_origin(0, 10, 1, 1), **profile) as dst:
         dst.write(np.zeros((1, 10, 10), np.float32))
     images = str(small_survey / "images")
-    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "a"), "--dem", str(tmp_path / "far.tif")])
+    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "a"), "--dem", str(tmp_path / "far.tif"), "--mode", "quick"])
     assert result.exit_code == 1 and "does not cover the photos" in result.stderr
-    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "b"), "--dem", str(tmp_path / "nocrs.tif")])
+    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "b"), "--dem", str(tmp_path / "nocrs.tif"), "--mode", "quick"])
     assert result.exit_code == 1 and "nocrs.tif: the DEM has no CRS" in result.stderr
 
 

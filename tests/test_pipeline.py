@@ -11,7 +11,7 @@ from aeromap.camera import load_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import site_crs
 from aeromap.photos import scan
-from aeromap.pipeline import MapConfig, run_map
+from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import ground_displacement, measure_offsets
 from tests.conftest import SMALL_SURVEY, shared
@@ -20,7 +20,7 @@ from tests.conftest import SMALL_SURVEY, shared
 @pytest.fixture(scope="module")
 def quick_map(small_survey, tmp_path_factory):
     out = tmp_path_factory.mktemp("quick")
-    return out, run_map(small_survey / "images", out)
+    return out, run_map(small_survey / "images", out, MapConfig(mode=Mode.QUICK))
 
 
 def tag_noise_displacement(survey) -> float:
@@ -45,7 +45,7 @@ def test_quick_map_is_within_the_tag_noise(quick_map, small_survey):
 
 
 def test_truth_poses_over_the_dsm_are_exact(small_survey, tmp_path):
-    config = MapConfig(cameras=small_survey / "truth" / "poses.json", dem=small_survey / "truth" / "dsm.tif")
+    config = MapConfig(mode=Mode.QUICK, cameras=small_survey / "truth" / "poses.json", dem=small_survey / "truth" / "dsm.tif")
     report = run_map(small_survey / "images", tmp_path, config)
     offsets = measure_offsets(tmp_path / "orthophoto.tif", small_survey / "truth" / "ortho.tif", block=128)
     print(f"truth poses: RMSE {offsets.rmse_m * 100:.2f} cm = {offsets.rmse_m / SMALL_SURVEY.gsd:.3f} GSD")
@@ -77,8 +77,8 @@ def test_outputs_follow_the_contract(quick_map):
 
 
 def test_window_size_does_not_change_the_mosaic(small_survey, tmp_path):
-    a = run_map(small_survey / "images", tmp_path / "a", MapConfig(resolution=0.2, block=1024))
-    b = run_map(small_survey / "images", tmp_path / "b", MapConfig(resolution=0.2, block=96, cache_mb=1))
+    a = run_map(small_survey / "images", tmp_path / "a", MapConfig(mode=Mode.QUICK, resolution=0.2, block=1024))
+    b = run_map(small_survey / "images", tmp_path / "b", MapConfig(mode=Mode.QUICK, resolution=0.2, block=96, cache_mb=1))
     assert a["stages"]["ortho"]["windows"] == 1 and b["stages"]["ortho"]["windows"] > 20
     with rasterio.open(tmp_path / "a" / "orthophoto.tif") as ra, rasterio.open(tmp_path / "b" / "orthophoto.tif") as rb:
         np.testing.assert_array_equal(ra.read(), rb.read())
@@ -93,7 +93,7 @@ def test_bad_photos_are_reported_and_the_rest_mapped(small_survey, tmp_path):
     (folder / "TRUNCATED.JPG").write_bytes(good[: len(good) // 2])
     from PIL import Image
     Image.new("RGB", (800, 600), (90, 120, 60)).save(folder / "NOGPS.JPG")
-    report = run_map(folder, tmp_path / "out", MapConfig(resolution=0.25))
+    report = run_map(folder, tmp_path / "out", MapConfig(mode=Mode.QUICK, resolution=0.25))
     reasons = {r["image"]: r["reason"] for r in report["photos_rejected"]}
     assert set(reasons) == {"EMPTY.JPG", "NOTES.JPG", "TRUNCATED.JPG", "NOGPS.JPG"}
     assert "empty" in reasons["EMPTY.JPG"] and "GPS" in reasons["NOGPS.JPG"]
@@ -109,7 +109,7 @@ def test_a_photo_that_cannot_be_decoded_is_rejected_not_fatal(small_survey, tmp_
     sof = data.find(b"\xff\xc0")
     data[sof:sof + 2] = b"\xff\xc3"     # claims lossless coding: the header reads, the pixels do not
     (folder / "SIM_0003.JPG").write_bytes(bytes(data))
-    report = run_map(folder, tmp_path / "out", MapConfig(resolution=0.25))
+    report = run_map(folder, tmp_path / "out", MapConfig(mode=Mode.QUICK, resolution=0.25))
     assert report["photos_rejected"] == [{"image": "SIM_0003.JPG", "reason": "cannot decode the image"}]
     assert report["photos_used"] == 7
     cameras = json.loads((tmp_path / "out" / "cameras.json").read_text())
@@ -121,9 +121,9 @@ def test_clear_errors_for_unusable_input(small_survey, tmp_path):
     with pytest.raises(InputError, match="no JPEG or TIFF photos"):
         run_map(tmp_path / "empty", tmp_path / "out")
     with pytest.raises(InputError, match="DEM file not found"):
-        run_map(small_survey / "images", tmp_path / "out", MapConfig(dem=tmp_path / "missing.tif"))
+        run_map(small_survey / "images", tmp_path / "out", MapConfig(mode=Mode.QUICK, dem=tmp_path / "missing.tif"))
     with pytest.raises(InputError, match="--resolution must be positive"):
-        run_map(small_survey / "images", tmp_path / "out", MapConfig(resolution=-1.0))
+        run_map(small_survey / "images", tmp_path / "out", MapConfig(mode=Mode.QUICK, resolution=-1.0))
 
 
 def test_a_failed_run_leaves_a_report(small_survey, tmp_path):
@@ -132,7 +132,7 @@ def test_a_failed_run_leaves_a_report(small_survey, tmp_path):
     grid = Grid.covering("EPSG:32632", (100000, 100000, 100100, 100100), 10.0)
     write_heights(far, np.full(grid.shape, 420.0), grid)
     with pytest.raises(InputError, match="does not cover"):
-        run_map(small_survey / "images", tmp_path / "out", MapConfig(dem=far))
+        run_map(small_survey / "images", tmp_path / "out", MapConfig(mode=Mode.QUICK, dem=far))
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert "does not cover" in report["error"]
     assert report["stages"]["photos"]["read"] == 8 and "terrain" in report["stages"]
@@ -143,7 +143,7 @@ def test_a_failed_run_leaves_a_report(small_survey, tmp_path):
 def test_brighton_quick_map_overlaps_nodeodm(tmp_path):
     images = shared("brighton_beach_dji", "images")
     reference = shared("brighton_beach_dji", "reference_nodeodm", "odm_orthophoto", "odm_orthophoto.tif")
-    report = run_map(images, tmp_path, MapConfig(resolution=0.1))
+    report = run_map(images, tmp_path, MapConfig(mode=Mode.QUICK, resolution=0.1))
     assert report["photos_used"] == 18 and report["crs"] == "EPSG:32615"
     assert report["gsd_m"] == pytest.approx(0.0178, abs=0.001)   # 39.8 m / 2222 px
     with rasterio.open(tmp_path / "orthophoto.tif") as ours, rasterio.open(reference) as ref:
@@ -166,7 +166,7 @@ def test_memory_does_not_grow_with_the_mosaic(small_survey, tmp_path):
     for res in (0.04, 0.01):
         out = tmp_path / str(res)
         subprocess.run([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
-                        str(small_survey / "images"), "-o", str(out), "--resolution", str(res), "--quiet"],
+                        str(small_survey / "images"), "-o", str(out), "--resolution", str(res), "--quiet", "--mode", "quick"],
                        check=True, capture_output=True)
         reports[res] = json.loads((out / "report.json").read_text())["stages"]["ortho"]
     raw_growth_mb = (reports[0.01]["pixels"] - reports[0.04]["pixels"]) * 4 / 1e6

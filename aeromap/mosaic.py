@@ -1,0 +1,530 @@
+"""Seamless mosaic windows from ortho patches: seamlines, gain compensation, multiband blending.
+
+The orthomosaic is built window by window. For one output window the caller has, for every photo
+that sees it, the photo resampled onto the window (an *ortho patch*, ``(rows, cols, 3)``), the
+mask of the pixels it sees and a per-pixel nadir cost. This module turns those into one seamless
+RGBA window with three pure-array steps:
+
+1. :func:`seam_labels` — which photo each output pixel comes from (distance-transform seamlines,
+   ties broken by nearness to nadir);
+2. :func:`overlap_stats` + :func:`solve_gains` — per-photo, per-channel gains that equalise the
+   photos' brightness over their overlaps (Brown & Lowe 2007, as OpenCV's ``GainCompensator``);
+3. :func:`blend_window` — Burt & Adelson multiresolution-spline (Laplacian pyramid) blending of
+   the gain-corrected patches along the seams.
+
+Every step is a deterministic function of the inputs in a bounded neighbourhood of each pixel,
+so windows computed independently agree along their shared edges when they are padded:
+
+* labels are exact on pixels at least :func:`label_pad` ``(edge_clip)`` (≈ 1.02 ``edge_clip``)
+  from the padded window's border;
+* the blend is exact (to ±1 grey level) on pixels at least :func:`pad_for` ``(levels)`` from the
+  border, *provided the labels are exact there*, and provided the padded window's origin is a
+  multiple of ``2**levels`` output pixels (pyramids subsample on even pixels: a shifted window
+  has a different pyramid lattice);
+* so a window that runs both steps itself needs ``label_pad(edge_clip) + pad_for(levels)``,
+  rounded up so that its origin stays on the ``2**levels`` lattice (see :func:`window_pad`).
+
+The per-pixel kernels are serial numba functions that release the GIL, and OpenCV releases it
+too: parallelise over windows (threads), not inside one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import rasterio
+from numba import njit
+from rasterio.windows import Window
+
+from aeromap.ortho import GDAL_CACHE_MB, Frame, PhotoCache, project_grid, reduction_for, seen_bounds
+from aeromap.rasters import CogWriter, Grid
+from aeromap.terrain import Terrain
+
+#: OpenCV's 5 × 5 chamfer distance is at least this fraction of the Euclidean distance.
+CHAMFER_MIN_RATIO = 0.982
+
+#: Default number of pyramid levels: a brightness step is spread over ≈ 3 · 2**5 ≈ 90 px.
+DEFAULT_LEVELS = 5
+
+
+# --------------------------------------------------------------------------------------------
+# Seamlines
+# --------------------------------------------------------------------------------------------
+
+def edge_distance(valid: np.ndarray, edge_clip: float) -> np.ndarray:
+    """Distance (pixels) of each valid pixel to the nearest non-valid one, clipped at ``edge_clip``.
+
+    ``valid``: (rows, cols) bool. Returns (rows, cols) float32: ``min(d, edge_clip)`` on valid
+    pixels, 0 elsewhere. ``d`` is OpenCV's 5 × 5 chamfer distance (−1.8 % to +1.9 % of
+    Euclidean, 6× faster than the exact transform: 4 ms per megapixel). Pixels outside the window are
+    *unknown*, not invalid: OpenCV's transform treats the image border as feature-free, which is
+    what we want — the window border is not a photo edge (``tests/test_mosaic.py`` pins this
+    down, so no padded copy of the mask is needed). Clipping makes the value depend only on the
+    mask within :func:`label_pad` ``(edge_clip)`` of the pixel.
+    """
+    d = cv2.distanceTransform(np.ascontiguousarray(valid, bool).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+    return np.minimum(d, np.float32(edge_clip), out=d)
+
+
+@njit(cache=True, nogil=True)
+def _take_better(labels, best_d, best_n, d, cost, mask, k):
+    """Give pixels to photo ``k`` where it sees them farther from its edge, or as far and nearer nadir."""
+    rows, cols = labels.shape
+    for r in range(rows):
+        for c in range(cols):
+            if mask[r, c]:
+                dd, bd = d[r, c], best_d[r, c]
+                if dd > bd or (dd == bd and cost[r, c] < best_n[r, c]):
+                    labels[r, c] = k
+                    best_d[r, c] = dd
+                    best_n[r, c] = cost[r, c]
+
+
+def seam_labels(valid: Sequence[np.ndarray], nadir: Sequence[np.ndarray], edge_clip: float) -> np.ndarray:
+    """Assign every output pixel to one photo: (rows, cols) int16 photo positions, -1 where none.
+
+    ``valid[k]``: (rows, cols) bool, the pixels photo ``k`` sees (in true-ortho mode without its
+    blind spots). ``nadir[k]``: (rows, cols) float32, a cost that is smaller nearer the photo's
+    nadir (e.g. tan of the off-nadir angle); its values off ``valid[k]`` are ignored.
+
+    The score is lexicographic: first the larger clipped edge distance
+    ``d_k = min(distance to the nearest pixel photo k does not see, edge_clip)``
+    (:func:`edge_distance`), then the smaller nadir cost, then the lower list position. Why
+    lexicographic rather than ``nadir - alpha * d``: the two have unrelated units (pixels vs.
+    tan), and ``alpha`` would have to change with resolution and altitude; the lexicographic
+    order has a single, geometric parameter and a clean outcome. Where both photos are at least
+    ``edge_clip`` inside, the nearest-to-nadir photo wins (best geometry, as the plain nadir
+    mosaic); within ``edge_clip`` of an edge or blind spot the photo seen farther from its edge
+    wins. In 1-D the seam is the nadir seam clamped to at least ``edge_clip`` from both photos'
+    edges, or the middle of an overlap narrower than ``2 * edge_clip``; around a blind spot the
+    other photo takes a margin of up to ``edge_clip``. Seams thus keep clear of edges and blind
+    spots, which the blender needs (it reaches across seams).
+
+    Keep the photo order consistent across windows (e.g. by global photo index): it only decides
+    exact ties in both distance and nadir cost, but those must resolve the same way everywhere.
+    Labels are exact on pixels at least :func:`label_pad` ``(edge_clip)`` from the window border.
+    """
+    if not valid:
+        raise ValueError("seam_labels needs at least one photo")
+    shape = valid[0].shape
+    labels = np.full(shape, -1, np.int16)
+    best_d = np.full(shape, -1.0, np.float32)
+    best_n = np.full(shape, np.inf, np.float32)
+    for k, (mask, cost) in enumerate(zip(valid, nadir)):
+        mask = np.ascontiguousarray(mask, bool)
+        if mask.any():
+            _take_better(labels, best_d, best_n, edge_distance(mask, edge_clip),
+                         np.ascontiguousarray(cost, np.float32), mask, k)
+    return labels
+
+
+# --------------------------------------------------------------------------------------------
+# Gain compensation
+# --------------------------------------------------------------------------------------------
+
+def overlap_stats(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], index: Sequence[int],
+                  out_sums: np.ndarray, out_counts: np.ndarray) -> None:
+    """Accumulate pairwise overlap sums of one (low-resolution) window, in place.
+
+    ``patches[k]``: (rows, cols, C) uint8/float, ``valid[k]``: (rows, cols) bool, for the photos
+    with global indices ``index[k]`` (distinct). Adds to ``out_sums[i, j, c]`` (n, n, C) float64
+    the sum of photo ``i``'s channel ``c`` over the pixels both ``i`` and ``j`` see, and to
+    ``out_counts[i, j]`` (n, n, float or int) the number of those pixels (the diagonal gets each
+    photo's own sums and counts; :func:`solve_gains` ignores it). Patch values off ``valid`` are
+    never used (NaN is fine). Two matrix products over all pixels, no loop over pairs.
+    Means for :func:`solve_gains` are ``out_sums / out_counts[..., None]`` (see
+    :func:`overlap_means`).
+    """
+    idx = np.asarray(index, np.intp)
+    if len(set(idx.tolist())) != len(idx):
+        raise ValueError("overlap_stats: index must not repeat a photo")
+    if len(idx) == 0:
+        return
+    v = np.stack([m.reshape(-1) for m in valid], axis=1).astype(np.float64)          # (P, m)
+    x = np.stack([np.where(m[..., None], p, 0).reshape(-1, p.shape[-1])              # (P, m, C)
+                  for p, m in zip(patches, valid)], axis=1).astype(np.float64)
+    sel = np.ix_(idx, idx)
+    out_counts[sel] += (v.T @ v).astype(out_counts.dtype)
+    out_sums[sel] += np.einsum("pic,pj->ijc", x, v, optimize=True)
+
+
+def overlap_means(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Mean intensities (n, n, C) float64 from :func:`overlap_stats` accumulators (0 where no overlap)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = sums / counts[..., None]
+    return np.where(counts[..., None] > 0, means, 0.0)
+
+
+def solve_gains(means: np.ndarray, counts: np.ndarray, sigma_n: float = 10.0,
+                sigma_g: float = 0.1) -> np.ndarray:
+    """Per-photo, per-channel gains (n, C) float64 that equalise overlapping photos.
+
+    ``means[i, j, c]`` (n, n, C): mean of photo ``i`` over its overlap with photo ``j`` in grey
+    levels (0–255 scale: ``sigma_n`` is in those units); ``counts[i, j]`` (n, n): overlap pixels
+    (symmetric; the diagonal is ignored). Minimises, per channel, Brown & Lowe's
+
+        e = Σ_{i≠j} N_ij ((g_i I_ij − g_j I_ji)² / σn² + (1 − g_i)² / σg²)
+
+    by its normal equations (a dense n × n solve per channel). The prior pulls every gain towards
+    1, which also shrinks the correction: with the defaults (OpenCV's) and means ≈ 100, photos
+    ±20 % apart are left ≈ 5 % apart; ``sigma_g=1`` leaves < 0.1 %. Photos without overlaps get 1.
+    """
+    means = np.asarray(means, np.float64)
+    n_ = np.array(counts, np.float64)
+    np.fill_diagonal(n_, 0.0)
+    alpha, beta = 1.0 / sigma_n**2, 1.0 / sigma_g**2
+    gains = np.ones((means.shape[0], means.shape[2]))
+    lonely = n_.sum(axis=1) == 0
+    for c in range(means.shape[2]):
+        i_ = np.where(n_ > 0, means[..., c], 0.0)
+        a = -2.0 * alpha * n_ * i_ * i_.T
+        a[np.diag_indices_from(a)] += (n_ * (2.0 * alpha * i_**2 + beta)).sum(axis=1)
+        b = beta * n_.sum(axis=1)
+        a[lonely] = 0.0
+        a[lonely, lonely] = 1.0
+        b[lonely] = 1.0
+        gains[:, c] = np.linalg.solve(a, b)
+    return gains
+
+
+# --------------------------------------------------------------------------------------------
+# Multiband blending
+# --------------------------------------------------------------------------------------------
+
+def pad_for(levels: int) -> int:
+    """Padding (output pixels) that keeps a window's interior independent of its border.
+
+    A level-``L`` Laplacian pyramid with OpenCV's 5-tap ``pyrDown``/``pyrUp`` kernels reaches
+    ``2 (2^L − 1)`` pixels building the Gaussian pyramid and as far again collapsing it: the
+    hard bound ``4 (2^L − 1)``, rounded up to ``4 · 2^L`` (a multiple of ``2^L``, which keeps
+    padded windows on the pyramid lattice). Measured on a 2048-px scene cut in two (5 levels):
+    pads of 96 and 128 give identical interiors, 64 agrees to ±1, 32 is off by 3.
+    """
+    return 4 * 2**levels
+
+
+def levels_for(pad: int) -> int:
+    """The most pyramid levels whose :func:`pad_for` fits in ``pad`` (at least 1)."""
+    levels = 1
+    while pad_for(levels + 1) <= pad:
+        levels += 1
+    return levels
+
+
+def label_pad(edge_clip: float) -> int:
+    """Padding (pixels) that makes :func:`seam_labels` exact on a window's interior.
+
+    A pixel's clipped edge distance depends on the mask within ``edge_clip`` chamfer distance,
+    i.e. at most ``edge_clip / CHAMFER_MIN_RATIO`` pixels (≈ 1.02 ``edge_clip``) away.
+    """
+    return int(np.ceil(edge_clip / CHAMFER_MIN_RATIO))
+
+
+def window_pad(edge_clip: float, levels: int) -> int:
+    """Padding for a window that computes its own labels and blend: ``label_pad + pad_for``,
+    rounded up to a multiple of ``2**levels`` (so a window at ``i · size − pad`` stays aligned
+    when ``size`` is a multiple of ``2**levels``)."""
+    step = 2**levels
+    return int(-(-(label_pad(edge_clip) + pad_for(levels)) // step) * step)
+
+
+def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+    """Gaussian pyramid ``[image, pyrDown(image), …]`` of ``levels + 1`` float32 images."""
+    pyr = [image]
+    for _ in range(levels):
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    return pyr
+
+
+def _up(image: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """``pyrUp`` of ``image`` to the size of ``like``."""
+    return cv2.pyrUp(image, dstsize=(like.shape[1], like.shape[0]))
+
+
+def _max_levels(shape: tuple[int, ...]) -> int:
+    """How many times an image of ``shape`` can be halved before a side drops below 2 pixels."""
+    return max(int(np.floor(np.log2(max(min(shape[:2]), 1)))), 0)
+
+
+# Fused per-pixel kernels (numpy would make a full-size temporary per operation); serial, as
+# parallel kernels were 4× slower beside OpenCV's threads on 2 busy cores. Images are
+# (rows, cols, channels) float32; 4-channel stacks hold three colour channels and a weight.
+
+@njit(cache=True, nogil=True)
+def _completed_stack(patch, valid, hard, mask):
+    """(rows, cols, 4) float32: the patch where valid, else ``hard``; and ``mask`` as the weight."""
+    rows, cols = valid.shape
+    out = np.empty((rows, cols, 4), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            if valid[r, c]:
+                for ch in range(3):
+                    out[r, c, ch] = np.float32(patch[r, c, ch])
+            else:
+                for ch in range(3):
+                    out[r, c, ch] = hard[r, c, ch]
+            out[r, c, 3] = np.float32(1.0) if mask[r, c] else np.float32(0.0)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _paste(hard, taken, patch, known, mask):
+    """Paste ``patch`` into the hard-seam mosaic where labelled ``mask``, and where it is
+    ``known`` and nothing is ``taken`` yet (then mark it taken)."""
+    rows, cols = mask.shape
+    for r in range(rows):
+        for c in range(cols):
+            if mask[r, c] or (known[r, c] and not taken[r, c]):
+                taken[r, c] = True
+                for ch in range(3):
+                    hard[r, c, ch] = np.float32(patch[r, c, ch])
+
+
+@njit(cache=True, nogil=True)
+def _add_band(num, den, g, up, top):
+    """``num += w · (g − up)`` (``g`` alone at the top level) and ``den += w``, ``w = g[..., 3]``."""
+    rows, cols = den.shape
+    for r in range(rows):
+        for c in range(cols):
+            w = g[r, c, 3]
+            if w == 0:
+                continue
+            den[r, c] += w
+            for ch in range(3):
+                band = g[r, c, ch] if top else g[r, c, ch] - up[r, c, ch]
+                num[r, c, ch] += w * band
+
+
+@njit(cache=True, nogil=True)
+def _collapse_step(num, den, up, top):
+    """Blended band ``num / den`` (0 where ``den`` is 0) plus the upsampled coarser result."""
+    rows, cols = den.shape
+    out = np.empty((rows, cols, 3), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            d = den[r, c]
+            for ch in range(3):
+                band = num[r, c, ch] / d if d > 0 else np.float32(0.0)
+                out[r, c, ch] = band if top else band + up[r, c, ch]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _to_rgba(image, labels):
+    """Rounded, clipped uint8 rgb (0 where ``labels < 0``) and alpha (255 where ``labels >= 0``)."""
+    rows, cols = labels.shape
+    rgb = np.zeros((rows, cols, 3), np.uint8)
+    alpha = np.zeros((rows, cols), np.uint8)
+    for r in range(rows):
+        for c in range(cols):
+            if labels[r, c] >= 0:
+                alpha[r, c] = 255
+                for ch in range(3):
+                    rgb[r, c, ch] = np.uint8(min(max(image[r, c, ch] + np.float32(0.5), 0.0), 255.0))
+    return rgb, alpha
+
+
+def _rgb(patch: np.ndarray) -> np.ndarray:
+    """Check a patch is (rows, cols, 3) and make it C-contiguous for the kernels."""
+    if patch.ndim != 3 or patch.shape[2] != 3:
+        raise ValueError(f"patches must be (rows, cols, 3), got {patch.shape}")
+    return np.ascontiguousarray(patch)
+
+
+def _accumulate(num: list[np.ndarray], den: list[np.ndarray], stack: np.ndarray, levels: int) -> None:
+    """Add one photo's weighted Laplacian pyramid to ``num`` and its weight pyramid to ``den``.
+
+    ``stack`` (rows, cols, 4) float32: the completed patch and the photo's label mask.
+    """
+    pyr = _pyramid(stack, levels)
+    for level in range(levels + 1):
+        top = level == levels
+        up = pyr[level] if top else _up(pyr[level + 1], pyr[level])
+        _add_band(num[level], den[level], pyr[level], up, top)
+
+
+def _collapse(num: list[np.ndarray], den: list[np.ndarray]) -> np.ndarray:
+    """Collapse the normalised blended pyramid ``num / den``: (rows, cols, 3) float32."""
+    out = None
+    for level in range(len(num) - 1, -1, -1):
+        top = out is None
+        up = num[level] if top else _up(out, num[level])
+        out = _collapse_step(num[level], den[level], up, top)
+    return out
+
+
+def _hard_mosaic(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], labels: np.ndarray):
+    """The hard-seam mosaic ``H`` (rows, cols, 3) float32 and the labelled photos' (patch, valid, mask)."""
+    hard = np.zeros(labels.shape + (3,), np.float32)
+    taken = labels >= 0
+    work = []
+    for k, patch in enumerate(patches):
+        mask = labels == k
+        known = np.ascontiguousarray(valid[k], bool)
+        if (mask & ~known).any():
+            raise ValueError(f"blend_window: photo {k} is labelled where it is not valid")
+        patch = _rgb(patch)
+        _paste(hard, taken, patch, known, mask)
+        if mask.any():
+            work.append((patch, known, mask))
+    return hard, work
+
+
+def blend_window(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], labels: np.ndarray,
+                 levels: int = DEFAULT_LEVELS) -> tuple[np.ndarray, np.ndarray]:
+    """Multiband-blend ortho patches along the seams of ``labels``: (rgb, alpha).
+
+    ``patches[k]``: (rows, cols, 3) uint8 or float32 (grey levels, gain-corrected);
+    ``valid[k]``: (rows, cols) bool, where patch ``k`` holds real data (values elsewhere are
+    never read and may be garbage, NaN included); ``labels``: (rows, cols) int16 from
+    :func:`seam_labels`, -1 where no photo; ``labels == k`` must lie within ``valid[k]``.
+
+    Near a seam each photo's pyramid reaches ≈ ``2 · 2^levels`` pixels past it, possibly into
+    its own invalid area (an edge or a blind spot next to the seam). There each patch is
+    completed with the hard-seam mosaic ``H`` (``patches[labels]``: what the other photos show
+    there; where ``labels`` is -1, the first photo valid there, else 0), so only real data
+    enters the pyramids. Each completed patch's Laplacian pyramid is weighted by the Gaussian
+    pyramid of ``labels == k``; bands are summed and normalised by the summed weights level by
+    level (as OpenCV's ``MultiBandBlender``, but with no epsilon: 0 only where no weight
+    reaches) and collapsed. The result is linear: ``H`` plus the blend of each photo's
+    difference to ``H`` on its valid area; the pyramid of a common image collapses back to it
+    exactly wherever weight reaches, so values where no photo is valid never matter (no
+    extrapolation is needed) and identical patches reproduce the input exactly, blind spots,
+    gaps and seams notwithstanding. A brightness step is spread over ≈ ``3 · 2^levels`` pixels
+    (1 to 19 of a 20 step: 87 px at 5 levels).
+
+    Returns rgb (rows, cols, 3) uint8 (0 where ``labels < 0``) and alpha (rows, cols) uint8
+    (255 where ``labels >= 0``). Windows agree with each other to ±1 on pixels
+    :func:`pad_for` ``(levels)`` inside their border if their origins are multiples of
+    ``2**levels`` and their labels agree there.
+    """
+    labels = np.ascontiguousarray(labels)
+    levels = min(levels, _max_levels(labels.shape))
+    shapes = [labels.shape]
+    for _ in range(levels):
+        shapes.append(((shapes[-1][0] + 1) // 2, (shapes[-1][1] + 1) // 2))
+    num = [np.zeros(s + (3,), np.float32) for s in shapes]
+    den = [np.zeros(s, np.float32) for s in shapes]
+    hard, work = _hard_mosaic(patches, valid, labels)
+    for patch, known, mask in work:
+        _accumulate(num, den, _completed_stack(patch, known, hard, mask), levels)
+    return _to_rgba(_collapse(num, den), labels)
+
+
+# --------------------------------------------------------------------------------------------
+# The mosaic, window by window
+# --------------------------------------------------------------------------------------------
+
+#: Photos are compared for gain compensation on a grid of at most this many pixels.
+GAIN_GRID_PIXELS = 1_000_000
+
+
+@dataclass(frozen=True)
+class BlendConfig:
+    """How the seamless mosaic is made."""
+
+    levels: int = DEFAULT_LEVELS    # pyramid levels: a seam's transition spans ≈ 3 · 2**levels px
+    edge_clip: float = 64.0         # seams are kept this far (output px) from photo edges if they can be
+    sigma_g: float = 0.25           # gain prior (1 sigma around gain 1)
+    block: int = 1024               # output window size (px), before padding
+
+
+@dataclass
+class _Scene:
+    """The photos that see the terrain, their :func:`~aeromap.ortho.seen_bounds` and gains (n, 3)."""
+
+    frames: list[Frame]
+    boxes: list[tuple]
+    gains: np.ndarray
+
+
+def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
+                   config: BlendConfig = BlendConfig(), progress: Callable[[int, int], None] | None = None,
+                   cache_mb: float = 1500.0) -> dict:
+    """Write the seamless mosaic of ``frames`` on ``grid`` as an RGBA COG at ``path``.
+
+    Gains are solved once on a coarse grid; then every output window, padded by
+    :func:`window_pad` so that it matches its neighbours, gets the photos' ortho patches, their
+    seamlines (:func:`seam_labels`) and the multiband blend (:func:`blend_window`). Memory is
+    bounded by the padded window and the photo cache, whatever the mosaic's size.
+    """
+    seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
+    unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
+    scene = _Scene([f for f, _ in seen], [b for _, b in seen], np.ones((len(seen), 3)))
+    scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g)
+    cache = PhotoCache(reduction_for(grid.res, gsd), cache_mb)
+    pad = window_pad(config.edge_clip, config.levels)
+    windows = list(grid.windows(config.block))
+    filled = 0
+    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
+        for i, window in enumerate(windows):
+            rgba = _blend_one(scene, grid, window, pad, terrain, cache, config)
+            if rgba is not None:
+                filled += int(np.count_nonzero(rgba[3]))
+                writer.write(window, rgba)
+            if progress:
+                progress(i + 1, len(windows))
+    unusable = {**cache.failed, **{name: "sees none of the terrain" for name in unseen}}
+    return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
+            "decode_reduction": cache.reduction, "pad_px": pad,
+            "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
+            "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
+
+
+def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g: float) -> np.ndarray:
+    """Per-photo RGB gains (n, 3) from the photos' overlaps on a coarse copy of ``grid``."""
+    n = len(scene.frames)
+    rows, cols = grid.shape
+    res = grid.res * max(1.0, np.sqrt(rows * cols / GAIN_GRID_PIXELS))
+    coarse = Grid.covering(grid.crs, grid.bounds, res)
+    cache = PhotoCache(reduction_for(res, gsd), budget_mb=300)
+    sums, counts = np.zeros((n, n, 3)), np.zeros((n, n))
+    for window in coarse.windows(1024):
+        patches, valid, _, index = _patches(scene, coarse.window_grid(window), terrain, cache)
+        overlap_stats(patches, valid, index, sums, counts)
+    return solve_gains(overlap_means(sums, counts), counts, sigma_g=sigma_g)
+
+
+def _patches(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache
+             ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[int]]:
+    """Ortho patches (rows, cols, 3) uint8 of the photos that see ``sub``, their valid masks,
+    nadir costs (tan of the off-nadir angle, +inf where invalid) and scene indices."""
+    patches, valid, nadir, index = [], [], [], []
+    for k, (frame, box) in enumerate(zip(scene.frames, scene.boxes)):
+        part = sub.slices(box)
+        if part is None or (image := cache.get(frame)) is None:
+            continue
+        cam = frame.camera.scaled(1 / cache.reduction)
+        map_x, map_y, score = project_grid(frame, sub.part(*part), terrain, cam)
+        if not np.isfinite(score).any():
+            continue
+        cost = np.full(sub.shape, np.inf, np.float32)
+        cost[part] = score
+        patch = np.zeros(sub.shape + (3,), np.uint8)
+        patch[part] = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        patches.append(patch)
+        valid.append(np.isfinite(cost))
+        nadir.append(cost)
+        index.append(k)
+    return patches, valid, nadir, index
+
+
+def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Terrain, cache: PhotoCache,
+               config: BlendConfig) -> np.ndarray | None:
+    """One output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it."""
+    padded = grid.window_grid(Window(window.col_off - pad, window.row_off - pad,
+                                     window.width + 2 * pad, window.height + 2 * pad))
+    patches, valid, nadir, index = _patches(scene, padded, terrain, cache)
+    if not patches:
+        return None
+    for patch, k in zip(patches, index):
+        cv2.multiply(patch, tuple(float(g) for g in scene.gains[k]) + (0.0,), dst=patch)
+    labels = seam_labels(valid, nadir, config.edge_clip)
+    rgb, alpha = blend_window(patches, valid, labels, config.levels)
+    inner = (slice(pad, pad + window.height), slice(pad, pad + window.width))
+    if not alpha[inner].any():
+        return None
+    return np.concatenate([np.moveaxis(rgb[inner], 2, 0), alpha[inner][None]])

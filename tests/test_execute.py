@@ -1,0 +1,184 @@
+"""Executors: the same results in input order everywhere, a bounded window, errors and addresses."""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from aeromap.errors import InputError
+from aeromap.execute import (DaskExecutor, ProcessExecutor, Scheduler, SerialExecutor,
+                             make_executor)
+
+# ------------------------------------------------------------------ task functions (top level: they pickle)
+
+
+def reduce_item(seed: int) -> tuple[int, int, np.ndarray]:
+    """Item, process and a seeded random array's reductions (bit-for-bit reproducible)."""
+    a = np.random.default_rng(seed).standard_normal((300, 200))
+    return seed, os.getpid(), np.concatenate([a.sum(axis=0), np.sort(a, axis=None)[::997], [a.std()]])
+
+
+#: tasks of :func:`sleepy`; the first ones take the longest
+SLEEPY_ITEMS = 10
+SLEEP = 0.03
+
+
+def sleepy(i: int) -> int:
+    time.sleep(SLEEP * (SLEEPY_ITEMS - i))
+    return i
+
+
+def identity(i: int) -> int:
+    return i
+
+
+def fresh(_) -> bytes:
+    return os.urandom(16)
+
+
+class Rejected(Exception):
+    """An exception type of our own, to see that it arrives as itself."""
+
+
+def fail_on_three(i: int) -> int:
+    if i == 3:
+        raise Rejected(f"item {i} is not wanted")
+    return i
+
+
+class Counted:
+    """A sized iterable that counts the items taken from it (= the tasks submitted)."""
+
+    def __init__(self, items):
+        self.items = list(items)
+        self.taken = 0
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __iter__(self):
+        for item in self.items:
+            self.taken += 1
+            yield item
+
+
+# ------------------------------------------------------------------ executors (started once per module)
+
+
+@pytest.fixture(scope="module")
+def process_executor():
+    with ProcessExecutor(2) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def dask_executor():
+    with DaskExecutor(workers=2) as ex:
+        yield ex
+
+
+@pytest.fixture(params=["serial", "process", "dask"])
+def executor(request):
+    if request.param == "serial":
+        return SerialExecutor()
+    return request.getfixturevalue(f"{request.param}_executor")
+
+
+# ------------------------------------------------------------------ tests
+
+
+def test_every_executor_gives_the_same_results_in_input_order(executor):
+    items = list(range(20))
+    expected = [reduce_item(i) for i in items]
+    calls = []
+    got = list(executor.map(reduce_item, items, progress=lambda done, total: calls.append((done, total))))
+    assert [g[0] for g in got] == items
+    for (_, _, values), (_, _, truth) in zip(got, expected):
+        assert values.dtype == truth.dtype and values.tobytes() == truth.tobytes()
+    assert calls == [(k, 20) for k in range(1, 21)]
+    pids = {g[1] for g in got}
+    if isinstance(executor, SerialExecutor):
+        assert pids == {os.getpid()}
+    else:
+        assert executor.workers == 2 and os.getpid() not in pids
+
+
+def test_uneven_durations_still_come_in_input_order_with_a_bounded_window(executor):
+    items = Counted(range(SLEEPY_ITEMS))
+    got, in_flight = [], []
+    progress = lambda done, total: in_flight.append(items.taken - done)   # noqa: E731
+    start = time.perf_counter()
+    for result in executor.map(sleepy, items, progress=progress, max_in_flight=3):
+        got.append(result)
+        # submitted, not yet yielded: the window is full (workers kept busy) but never more
+        assert items.taken - len(got) == min(3, SLEEPY_ITEMS - len(got))
+    elapsed = time.perf_counter() - start
+    assert got == list(range(SLEEPY_ITEMS))
+    assert in_flight == [min(3, SLEEPY_ITEMS - k) for k in range(1, SLEEPY_ITEMS + 1)]
+    if not isinstance(executor, SerialExecutor):        # two at a time: well under the serial time
+        assert elapsed < 0.75 * SLEEP * sum(range(1, SLEEPY_ITEMS + 1))
+
+
+def test_the_window_defaults_to_twice_the_workers(executor):
+    items = Counted(range(12))
+    for k, result in enumerate(executor.map(identity, items), 1):
+        assert result == k - 1
+        assert items.taken - k == min(2 * executor.workers, 12 - k)
+    assert list(executor.map(identity, [])) == []
+
+
+def test_equal_items_run_once_each(executor):
+    """Tasks are not taken for pure functions (Dask would run equal calls once)."""
+    assert len(set(executor.map(fresh, [0] * 6))) == 6
+
+
+def test_an_error_in_a_task_reaches_the_caller_as_itself(executor):
+    got = []
+    with pytest.raises(Rejected, match="item 3 is not wanted"):
+        for result in executor.map(fail_on_three, range(8)):
+            got.append(result)
+    assert got == [0, 1, 2]
+    assert list(executor.map(identity, range(4))) == [0, 1, 2, 3]     # still usable
+
+
+def test_make_executor_maps_the_options(dask_executor):
+    assert Scheduler("dask") is Scheduler.DASK
+    with make_executor() as ex:
+        assert isinstance(ex, ProcessExecutor) and ex.workers == os.cpu_count()
+    with make_executor("local", 2) as ex:
+        assert isinstance(ex, ProcessExecutor) and ex.describe() == "local process pool (2 workers)"
+    for args in [("serial",), (None, 1), (Scheduler.LOCAL, 1)]:
+        with make_executor(*args) as ex:
+            assert isinstance(ex, SerialExecutor) and ex.describe() == "serial (1 worker)"
+    address = dask_executor.address
+    with make_executor(address) as ex:                  # a running scheduler, by its address
+        assert isinstance(ex, DaskExecutor) and ex.workers == 2
+        assert ex.describe() == f"dask {address} (2 workers)"
+        assert list(ex.map(identity, range(5))) == [0, 1, 2, 3, 4]
+    assert dask_executor.workers == 2                   # still running: only the client closed
+    for args in [(address, 2), ("serial", 3), (None, 0)]:
+        with pytest.raises(InputError):
+            make_executor(*args)
+
+
+def test_an_unreachable_scheduler_is_an_input_error_soon():
+    with socket.socket() as s:                          # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    start = time.perf_counter()
+    with pytest.raises(InputError, match=re.escape(address)):
+        DaskExecutor(address, timeout=1)
+    assert time.perf_counter() - start < 5
+
+
+@pytest.mark.parametrize("bad", ["foo://host:8786", "tcp://", "no-such-scheduler"])
+def test_a_malformed_scheduler_is_an_input_error_at_once(bad):
+    start = time.perf_counter()
+    with pytest.raises(InputError, match=re.escape(bad)):
+        make_executor(bad)
+    assert time.perf_counter() - start < 2
