@@ -72,6 +72,10 @@ def main(verbose: bool) -> None:
     import cv2
 
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # aeromap names bad files itself
+    if not verbose:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = pycolmap.logging.Level.ERROR.value   # aeromap reports the figures
 
 
 @main.command()
@@ -340,8 +344,9 @@ def demo(out: Path, seed: int) -> None:
         report = run_map(out / "images", out / "map", MapConfig(), bars)
     _summarise(report, out / "map")
     offsets = measure_offsets(out / "map" / "orthophoto.tif", out / "truth" / "ortho.tif")
-    click.echo(f"distance from the truth: RMSE {offsets.rmse_m:.2f} m over {len(offsets.shifts)} blocks "
-               f"(quick mode trusts GPS/IMU tags with ~1.5 m / 1.5 deg noise)")
+    click.echo(f"reprojection RMS {report['reprojection_rms_px']:.2f} px; distance from the truth: "
+               f"RMSE {offsets.rmse_m:.2f} m over {len(offsets.shifts)} blocks (GPS tags carry 1.5 m noise), "
+               f"{offsets.relative_rmse_m * 100:.1f} cm once the datum is removed")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -186,10 +186,12 @@ def _thread_env(threads: int) -> dict[str, str]:
 def _share_threads(threads: int) -> None:
     """Process initializer: this worker's share of the cores for numba, OpenCV and BLAS, so that
     N workers running parallel kernels do not start N × cores threads."""
-    os.environ.update(_thread_env(threads))       # for libraries not imported yet
-    if "numba" in sys.modules:                      # and those the fork server preloaded
-        import numba
+    env = _thread_env(threads)
+    if "numba" in sys.modules:                      # preloaded by the fork server: its thread pool
+        import numba                                # size is fixed (changing the variable now makes
+        env.pop("NUMBA_NUM_THREADS")                # numba refuse to launch), only the share is set
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    os.environ.update(env)                          # for libraries not imported yet
     if "cv2" in sys.modules:
         sys.modules["cv2"].setNumThreads(threads)
 

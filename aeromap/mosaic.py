@@ -143,12 +143,12 @@ def overlap_stats(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], in
         raise ValueError("overlap_stats: index must not repeat a photo")
     if len(idx) == 0:
         return
-    v = np.stack([m.reshape(-1) for m in valid], axis=1).astype(np.float64)          # (P, m)
-    x = np.stack([np.where(m[..., None], p, 0).reshape(-1, p.shape[-1])              # (P, m, C)
-                  for p, m in zip(patches, valid)], axis=1).astype(np.float64)
+    v = np.stack([m.reshape(-1) for m in valid]).astype(np.float32)                  # (P, m)
     sel = np.ix_(idx, idx)
-    out_counts[sel] += (v.T @ v).astype(out_counts.dtype)
-    out_sums[sel] += np.einsum("pic,pj->ijc", x, v, optimize=True)
+    out_counts[sel] += (v @ v.T).astype(out_counts.dtype)
+    for c in range(patches[0].shape[-1]):
+        x = np.stack([np.where(m, p[..., c], 0).reshape(-1) for p, m in zip(patches, valid)])   # (P, m)
+        out_sums[sel + (c,)] += x.astype(np.float32) @ v.T
 
 
 def overlap_means(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -419,7 +419,7 @@ def blend_window(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], lab
 # --------------------------------------------------------------------------------------------
 
 #: Photos are compared for gain compensation on a grid of at most this many pixels.
-GAIN_GRID_PIXELS = 1_000_000
+GAIN_GRID_PIXELS = 500_000
 
 
 @dataclass(frozen=True)
@@ -443,35 +443,66 @@ class _Scene:
 
 def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
                    config: BlendConfig = BlendConfig(), progress: Callable[[int, int], None] | None = None,
-                   cache_mb: float = 1500.0) -> dict:
+                   cache_mb: float = 1500.0, executor=None) -> dict:
     """Write the seamless mosaic of ``frames`` on ``grid`` as an RGBA COG at ``path``.
 
     Gains are solved once on a coarse grid; then every output window, padded by
     :func:`window_pad` so that it matches its neighbours, gets the photos' ortho patches, their
-    seamlines (:func:`seam_labels`) and the multiband blend (:func:`blend_window`). Memory is
-    bounded by the padded window and the photo cache, whatever the mosaic's size.
+    seamlines (:func:`seam_labels`) and the multiband blend (:func:`blend_window`). Windows run on
+    ``executor`` (:mod:`aeromap.execute`; default: in this process) and are written here as they
+    arrive. Memory is bounded by the windows in flight and the photo caches, whatever the
+    mosaic's size.
     """
     seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
     unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
     scene = _Scene([f for f, _ in seen], [b for _, b in seen], np.ones((len(seen), 3)))
     scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g)
-    cache = PhotoCache(reduction_for(grid.res, gsd), cache_mb)
-    pad = window_pad(config.edge_clip, config.levels)
+    workers = executor.workers if executor is not None else 1
+    job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / workers,
+               window_pad(config.edge_clip, config.levels), config)
     windows = list(grid.windows(config.block))
-    filled = 0
+    tasks = [(job, window) for window in windows]
+    results = executor.map(_blend_task, tasks, progress=progress) if executor is not None else map(_blend_task, tasks)
+    filled, failed = 0, {}
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
-        for i, window in enumerate(windows):
-            rgba = _blend_one(scene, grid, window, pad, terrain, cache, config)
+        for i, (window, (rgba, bad)) in enumerate(zip(windows, results)):
+            failed.update(bad)
             if rgba is not None:
                 filled += int(np.count_nonzero(rgba[3]))
                 writer.write(window, rgba)
-            if progress:
+            if progress and executor is None:
                 progress(i + 1, len(windows))
-    unusable = {**cache.failed, **{name: "sees none of the terrain" for name in unseen}}
+    unusable = {**failed, **{name: "sees none of the terrain" for name in unseen}}
     return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
-            "decode_reduction": cache.reduction, "pad_px": pad,
+            "decode_reduction": job.reduction, "pad_px": job.pad,
             "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
             "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What a worker needs to blend any window of the mosaic."""
+
+    scene: _Scene
+    grid: Grid
+    terrain: Terrain
+    reduction: int
+    cache_mb: float
+    pad: int
+    config: BlendConfig
+
+
+#: Each worker process's decoded photos, by (reduction, budget), kept from one window to the next.
+_CACHES: dict[tuple[int, float], PhotoCache] = {}
+
+
+def _blend_task(task: tuple[_Job, Window]) -> tuple[np.ndarray | None, dict[str, str]]:
+    """One window of the mosaic, in whichever process runs it: RGBA or None, and the photos
+    that could not be decoded."""
+    job, window = task
+    cache = _CACHES.setdefault((job.reduction, job.cache_mb), PhotoCache(job.reduction, job.cache_mb))
+    rgba = _blend_one(job.scene, job.grid, window, job.pad, job.terrain, cache, job.config)
+    return rgba, dict(cache.failed)
 
 
 def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g: float) -> np.ndarray:
@@ -482,49 +513,105 @@ def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g
     coarse = Grid.covering(grid.crs, grid.bounds, res)
     cache = PhotoCache(reduction_for(res, gsd), budget_mb=300)
     sums, counts = np.zeros((n, n, 3)), np.zeros((n, n))
-    for window in coarse.windows(1024):
-        patches, valid, _, index = _patches(scene, coarse.window_grid(window), terrain, cache)
+    for window in coarse.windows(512):
+        patches, valid, index = _patches(scene, coarse.window_grid(window), terrain, cache)
         overlap_stats(patches, valid, index, sums, counts)
     return solve_gains(overlap_means(sums, counts), counts, sigma_g=sigma_g)
 
 
-def _patches(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache
-             ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[int]]:
-    """Ortho patches (rows, cols, 3) uint8 of the photos that see ``sub``, their valid masks,
-    nadir costs (tan of the off-nadir angle, +inf where invalid) and scene indices."""
-    patches, valid, nadir, index = [], [], [], []
+def _coverage(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache) -> list[tuple]:
+    """For the photos that see ``sub``: ``(scene index, part, map_x, map_y, cost)``, with
+    ``part`` the (rows, cols) slices of ``sub`` their maps cover and ``cost`` (rows, cols) of
+    ``sub``, the tan of the off-nadir angle (+inf where the photo does not see the terrain)."""
+    seen = []
     for k, (frame, box) in enumerate(zip(scene.frames, scene.boxes)):
         part = sub.slices(box)
-        if part is None or (image := cache.get(frame)) is None:
+        if part is None:
             continue
         cam = frame.camera.scaled(1 / cache.reduction)
         map_x, map_y, score = project_grid(frame, sub.part(*part), terrain, cam)
-        if not np.isfinite(score).any():
-            continue
-        cost = np.full(sub.shape, np.inf, np.float32)
-        cost[part] = score
-        patch = np.zeros(sub.shape + (3,), np.uint8)
-        patch[part] = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        patches.append(patch)
-        valid.append(np.isfinite(cost))
-        nadir.append(cost)
-        index.append(k)
-    return patches, valid, nadir, index
+        if np.isfinite(score).any():
+            cost = np.full(sub.shape, np.inf, np.float32)
+            cost[part] = score
+            seen.append((k, part, map_x, map_y, cost))
+    return seen
+
+
+def _sample(scene: _Scene, k: int, part: tuple, map_x: np.ndarray, map_y: np.ndarray, shape: tuple,
+            cache: PhotoCache, gain: bool = True) -> np.ndarray | None:
+    """Photo ``k`` resampled onto a window of ``shape`` over ``part``: (rows, cols, 3) uint8,
+    gain-corrected; None if the photo cannot be decoded."""
+    image = cache.get(scene.frames[k])
+    if image is None:
+        return None
+    patch = np.zeros(shape + (3,), np.uint8)
+    patch[part] = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if gain:
+        cv2.multiply(patch, tuple(float(g) for g in scene.gains[k]) + (0.0,), dst=patch)
+    return patch
+
+
+def _patches(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache
+             ) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
+    """Uncorrected ortho patches (rows, cols, 3) uint8 of the photos that see ``sub``, their
+    valid masks and scene indices (for the gain statistics)."""
+    patches, valid, index = [], [], []
+    for k, part, map_x, map_y, cost in _coverage(scene, sub, terrain, cache):
+        patch = _sample(scene, k, part, map_x, map_y, sub.shape, cache, gain=False)
+        if patch is not None:
+            patches.append(patch)
+            valid.append(np.isfinite(cost))
+            index.append(k)
+    return patches, valid, index
 
 
 def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Terrain, cache: PhotoCache,
                config: BlendConfig) -> np.ndarray | None:
-    """One output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it."""
+    """One output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it.
+
+    Seamlines are placed among all the photos that see the padded window, on a grid
+    :data:`SEAM_FACTOR` times coarser (seams need no finer detail, and the padded window's origin
+    keeps that grid aligned from window to window); only the photos that win pixels are then
+    projected at full resolution, resampled and blended.
+    """
     padded = grid.window_grid(Window(window.col_off - pad, window.row_off - pad,
                                      window.width + 2 * pad, window.height + 2 * pad))
-    patches, valid, nadir, index = _patches(scene, padded, terrain, cache)
-    if not patches:
-        return None
-    for patch, k in zip(patches, index):
-        cv2.multiply(patch, tuple(float(g) for g in scene.gains[k]) + (0.0,), dst=patch)
-    labels = seam_labels(valid, nadir, config.edge_clip)
-    rgb, alpha = blend_window(patches, valid, labels, config.levels)
+    labels, winners = _coarse_seams(scene, padded, terrain, cache, config.edge_clip)
+    patches, valid = [], []
+    for position, k in enumerate(winners):
+        part = padded.slices(scene.boxes[k])
+        cam = scene.frames[k].camera.scaled(1 / cache.reduction)
+        map_x, map_y, score = project_grid(scene.frames[k], padded.part(*part), terrain, cam)
+        seen = np.zeros(padded.shape, bool)
+        seen[part] = np.isfinite(score)
+        labels[(labels == position) & ~seen] = -1            # the coarse seams' last pixel at an edge
+        patches.append(_sample(scene, k, part, map_x, map_y, padded.shape, cache))
+        valid.append(seen)
     inner = (slice(pad, pad + window.height), slice(pad, pad + window.width))
-    if not alpha[inner].any():
+    if not winners or not (labels[inner] >= 0).any():
         return None
+    rgb, alpha = blend_window(patches, valid, labels, config.levels)
     return np.concatenate([np.moveaxis(rgb[inner], 2, 0), alpha[inner][None]])
+
+
+#: Seamlines are placed on a grid this many times coarser than the mosaic's.
+SEAM_FACTOR = 4
+
+
+def _coarse_seams(scene: _Scene, padded: Grid, terrain: Terrain, cache: PhotoCache, edge_clip: float
+                  ) -> tuple[np.ndarray, list[int]]:
+    """Seam labels (rows, cols) int16 of ``padded`` at full resolution, as positions in the
+    returned list of scene indices (the photos that win pixels), -1 where no photo sees it."""
+    rows, cols = padded.shape
+    f = SEAM_FACTOR
+    coarse = Grid(padded.crs, padded.left, padded.top, padded.res * f, (-(-rows // f), -(-cols // f)))
+    seen = [s for s in _coverage(scene, coarse, terrain, cache) if cache.get(scene.frames[s[0]]) is not None]
+    if not seen:
+        return np.full(padded.shape, -1, np.int16), []
+    costs = [cost for *_, cost in seen]
+    coarse_labels = seam_labels([np.isfinite(c) for c in costs], costs, edge_clip / f)
+    used = np.unique(coarse_labels[coarse_labels >= 0])
+    relabel = np.full(len(seen) + 1, -1, np.int16)
+    relabel[used] = np.arange(len(used))
+    labels = relabel[coarse_labels].repeat(f, axis=0).repeat(f, axis=1)[:rows, :cols]
+    return np.ascontiguousarray(labels), [seen[i][0] for i in used]

@@ -150,7 +150,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
             if config.mode is Mode.FULL:
                 info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd,
                                            replace(config.blend, block=config.block), tick("ortho"),
-                                           config.cache_mb))
+                                           config.cache_mb, executor))
             else:
                 info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
                                         config.block, tick("ortho"), config.cache_mb))

@@ -16,18 +16,23 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import psutil
+
 from aeromap.rasters import atomic_path
 
 log = logging.getLogger(__name__)
 
 
 def _rss_mb() -> float:
-    """Resident memory of this process in MB (Linux /proc; 0 elsewhere)."""
-    try:
-        pages = int(Path("/proc/self/statm").read_text().split()[1])
-    except (OSError, ValueError, IndexError):
-        return 0.0
-    return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+    """Resident memory in MB of this process and its worker processes (the local pool's)."""
+    me = psutil.Process()
+    total = 0
+    for process in [me, *me.children(recursive=True)]:
+        try:
+            total += process.memory_info().rss
+        except psutil.Error:        # a worker that just ended
+            pass
+    return total / 1e6
 
 
 class _PeakSampler(threading.Thread):

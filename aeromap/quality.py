@@ -6,6 +6,7 @@ Both rasters are resampled onto one grid over their common area and compared blo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -35,8 +36,21 @@ class Offsets:
     def median_m(self) -> tuple[float, float]:
         return tuple(float(v) for v in np.median(self.shifts, axis=0)) if len(self.shifts) else (np.nan,) * 2
 
+    @property
+    def relative_rmse_m(self) -> float:
+        """RMSE once the best-fitting 2-D similarity (shift, rotation, scale) of the shifts is
+        removed: the map's own distortions, without the placement error of its datum."""
+        if len(self.shifts) < 3:
+            return np.nan
+        x, y = (self.centres - self.centres.mean(axis=0)).T
+        one, zero = np.ones_like(x), np.zeros_like(x)
+        design = np.vstack([np.column_stack([one, zero, x, -y]), np.column_stack([zero, one, y, x])])
+        observed = np.concatenate([self.shifts[:, 0], self.shifts[:, 1]])
+        residual = observed - design @ np.linalg.lstsq(design, observed, rcond=None)[0]
+        return float(np.sqrt(2 * np.mean(residual ** 2)))
+
     def to_dict(self) -> dict:
-        return {"rmse_m": self.rmse_m, "median_shift_m": self.median_m,
+        return {"rmse_m": self.rmse_m, "relative_rmse_m": self.relative_rmse_m, "median_shift_m": self.median_m,
                 "blocks": len(self.shifts), "blocks_tried": self.blocks_tried}
 
 
@@ -51,10 +65,11 @@ def _grey(vrt: WarpedVRT, window: Window) -> tuple[np.ndarray, np.ndarray]:
 
 
 def measure_offsets(map_path, reference_path, res: float | None = None, block: int = 256,
-                    min_response: float = 0.15) -> Offsets:
+                    min_response: float = 0.15, select: Callable[[Grid], bool] | None = None) -> Offsets:
     """Offsets of ``map_path`` from ``reference_path`` on blocks of ``block`` pixels at ``res``.
 
-    Blocks need full coverage in both rasters, texture, and a clear correlation peak.
+    Blocks need full coverage in both rasters, texture, a clear correlation peak and, if
+    ``select`` is given, ``select(block's grid)`` true (e.g. bare ground only).
     """
     with rasterio.open(map_path) as m, rasterio.open(reference_path) as ref:
         if m.crs is None or ref.crs is None:
@@ -68,14 +83,17 @@ def measure_offsets(map_path, reference_path, res: float | None = None, block: i
         opts = dict(crs=grid.crs, transform=grid.transform, width=grid.shape[1], height=grid.shape[0],
                     resampling=Resampling.bilinear)
         with WarpedVRT(m, **opts) as vm, WarpedVRT(ref, **opts) as vr:
-            return _correlate_blocks(vm, vr, grid, block, min_response)
+            return _correlate_blocks(vm, vr, grid, block, min_response, select)
 
 
-def _correlate_blocks(vm, vr, grid: Grid, block: int, min_response: float) -> Offsets:
+def _correlate_blocks(vm, vr, grid: Grid, block: int, min_response: float,
+                      select: Callable[[Grid], bool] | None) -> Offsets:
     hann = cv2.createHanningWindow((block, block), cv2.CV_32F)
     centres, shifts, tried = [], [], 0
     for window in grid.windows(block):
         if window.width < block or window.height < block:
+            continue
+        if select is not None and not select(grid.window_grid(window)):
             continue
         a, va = _grey(vm, window)
         b, vb = _grey(vr, window)
@@ -103,3 +121,18 @@ def ground_displacement(camera, pose, true_pose, z: float, fraction: float = 0.5
     truth = ground_points(camera, true_pose, ji, z)
     placed = ground_points(camera, pose, ji, z)
     return float(np.sqrt(np.mean(np.sum((placed[:2] - truth[:2]) ** 2, axis=0))))
+
+
+def bare_ground(dsm_path, dtm_path, tolerance: float = 0.1) -> Callable[[Grid], bool]:
+    """A ``select`` for :func:`measure_offsets`: blocks where the DSM stays within ``tolerance``
+    metres of the DTM (no roofs, trees or their leaning walls)."""
+    def select(block: Grid) -> bool:
+        heights = []
+        for path in (dsm_path, dtm_path):
+            with rasterio.open(path) as src, WarpedVRT(
+                    src, crs=block.crs, transform=block.transform, width=block.shape[1],
+                    height=block.shape[0], resampling=Resampling.max) as vrt:
+                heights.append(vrt.read(1, masked=True))
+        return bool(np.ma.max(np.abs(heights[0] - heights[1])) <= tolerance)
+    return select
+

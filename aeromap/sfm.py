@@ -36,6 +36,9 @@ log = logging.getLogger(__name__)
 def _ignore(done: int, total: int) -> None:
     """A progress callback that shows nothing."""
 
+#: Seed of COLMAP's RANSAC and mapper, so that a run and its resumed twin agree.
+RANDOM_SEED = 1
+
 #: COLMAP's pixel-centre convention minus OpenCV's (pixels).
 COLMAP_SHIFT = 0.5
 
@@ -242,7 +245,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
         gps = db.pose_priors()
     finally:
         db.close()
-    rec = _map(workdir, frames[0].path.parent)
+    rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"))
     adjustment = adjust(rec, gps, config)
     by_name = {f.name: f for f in frames}
     adjusted = to_frames(rec, by_name, origin)
@@ -291,16 +294,19 @@ def _match(db: Database, frames: list[Frame], pairs: list[tuple[int, int]], work
         pairs_file = workdir / "pairs.txt"
         pairs_file.write_text("".join(f"{frames[i].name} {frames[j].name}\n" for i, j in pairs))
         db.close()
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = RANDOM_SEED
         pycolmap.match_image_pairs(str(db.path), pairing_options=pycolmap.ImportedPairingOptions(
-            match_list_path=str(pairs_file)))
+            match_list_path=str(pairs_file)), verification_options=verification)
         db.db = pycolmap.Database.open(str(db.path))
         done.touch()
     progress(len(pairs), len(pairs))
     return db.verified_pairs()
 
 
-def _map(workdir: Path, image_dir: Path) -> pycolmap.Reconstruction:
-    """COLMAP's incremental mapper with GPS priors, intrinsics held (once; kept in ``sparse/``)."""
+def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress) -> pycolmap.Reconstruction:
+    """COLMAP's incremental mapper with GPS priors, intrinsics held (once; kept in ``sparse/``);
+    ``progress`` counts the photos registered."""
     model = workdir / "sparse" / "model"
     if not (model / "images.bin").exists():
         shutil.rmtree(workdir / "sparse", ignore_errors=True)
@@ -310,16 +316,20 @@ def _map(workdir: Path, image_dir: Path) -> pycolmap.Reconstruction:
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
         options.extract_colors = False
+        options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = RANDOM_SEED
         options.ba_global_frames_ratio = options.ba_global_points_ratio = 1.4   # fewer global
         options.ba_global_max_refinements, options.ba_local_max_refinements = 2, 1  # adjustments
-        models = pycolmap.incremental_mapping(str(workdir / "database.db"), str(image_dir),
-                                              str(workdir / "sparse"), options)
+        registered = iter(range(3, photos + 1))       # the first callback follows the initial pair
+        models = pycolmap.incremental_mapping(
+            str(workdir / "database.db"), str(image_dir), str(workdir / "sparse"), options,
+            next_image_callback=lambda: progress(min(next(registered, photos), photos), photos))
         if not models:
             raise ReconstructionError("the photos could not be tied together: no two photos share "
                                       "enough features (too little overlap or texture)")
         best = max(models.values(), key=lambda r: r.num_reg_images())
         model.mkdir(parents=True)
         best.write(str(model))
+    progress(photos, photos)
     return pycolmap.Reconstruction(str(model))
 
 

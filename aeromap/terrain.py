@@ -114,21 +114,35 @@ MIN_DTM_POINTS = 10
 DTM_PAD_CELLS = 3
 #: Largest DTM grid (nodes): sparse points never justify more; beyond it ``res`` is surely a mistake.
 MAX_DTM_NODES = 4_000_000
-#: The points are classified on a stiff surface first: smoothness at least CLASSIFY_SMOOTHNESS
-#: metres. Roofs and crowns narrower than a few times it cannot hold it up and are eaten from their
-#: edges by the reweighting, while hills of wavelengths above ≈ 10 × it are followed to within a few
-#: per cent of their height (a stiffer surface would cut hilltops, which would then be lost).
-CLASSIFY_SMOOTHNESS = 5.0
-CLASSIFY_TOLERANCE = 1.5
-#: That classification runs on a coarser copy of the grid (res × 2, × 4 …) with cells of at least
-#: half its smoothness (finer cells would add nothing to so smooth a surface) or with at most
-#: PYRAMID_TOP_NODES nodes, if the grid is at least 2 × PYRAMID_MIN_SIDE nodes across; the fit then
-#: continues from each copy on the next finer one with the given smoothness, up to the full grid.
+#: Gross low outliers (matching errors) are left out first: points more than LOW_STEP metres below
+#: the second lowest other point around them (:func:`_low_outliers`).
+LOW_STEP = 3.0
+#: Dense clusters of points (textured roofs, cars) must not outvote the sparser ground around them:
+#: the weights are normalised so that no square of DECLUSTER / √(points per m²) metres (≈ 4 points
+#: where they are even) weighs more than one point.
+DECLUSTER = 2.0
+#: The fit starts from seeds, one low point per SEED_CELL metres square (its SEED_QUANTILE point, the
+#: second lowest at least): ground unless a roof covers the whole square. A stiff surface (smoothness
+#: SEED_SMOOTHNESS metres) is fitted through them, dropping seeds more than SEED_TOLERANCE metres above
+#: it (roofs among ground seeds).
+SEED_CELL = 32.0
+SEED_QUANTILE = 0.05
+SEED_SMOOTHNESS = 16.0
+SEED_TOLERANCE = 3.0
+#: From there all points near the surface pull it up, solve after solve, as far as the ground goes on
+#: without steps (up hills, not up walls): on the coarsest grid with CLIMB_TOLERANCE × above_tolerance
+#: and up to CLIMB_ITERATIONS × iterations solves, then with above_tolerance on each finer grid.
+CLIMB_TOLERANCE = 2.0
+CLIMB_ITERATIONS = 2
+#: The coarsest grid is a copy of the DTM grid with res × 2, × 4 … up to cells of PYRAMID_TOP_RES
+#: metres (or at most PYRAMID_TOP_NODES nodes), if the grid is at least 2 × PYRAMID_MIN_SIDE nodes
+#: across: the many climbing solves are cheap there, the full grid needs a couple.
+PYRAMID_TOP_RES = 8.0
 PYRAMID_TOP_NODES = 40_000
 PYRAMID_MIN_SIDE = 6
-#: Below the surface, the Tukey cap on gross outliers is max(BELOW_SIGMAS × σ, BELOW_TOLERANCES ×
-#: above_tolerance) metres, σ the robust scale of the residuals below: large while the surface still
-#: rides on roofs, so the ground around them is kept; the floor keeps real hollows in.
+#: Below the surface, the Tukey cap on outliers is max(BELOW_SIGMAS × σ, BELOW_TOLERANCES ×
+#: above_tolerance) metres, σ the robust scale of the residuals below: large while the surface is
+#: still too high somewhere, so the ground there is kept; the floor keeps real hollows in.
 BELOW_SIGMAS = 5.0
 BELOW_TOLERANCES = 2.0
 #: The reweighting on a grid stops once no node moves more than this between two solves (m).
@@ -139,7 +153,6 @@ PCG_STEP = 5e-4
 MAX_PCG_ITERATIONS = 300
 #: The multigrid preconditioner is rebuilt when a solve needed more conjugate-gradient steps than this.
 REBUILD_AFTER = 12
-DEBUG = False
 #: Multigrid: levels are coarsened down to this many nodes, then solved directly.
 COARSEST_NODES = 2500
 #: Multigrid: l1-Jacobi sweeps before and after each coarse correction.
@@ -149,30 +162,39 @@ SMOOTHING_SWEEPS = 2
 def fit_dtm(xyz: np.ndarray, crs, res: float, bounds: tuple[float, float, float, float] | None = None,
             smoothness: float = 2.0, above_tolerance: float = 0.5, iterations: int = 10,
             ) -> tuple[Terrain, dict]:
-    """Fit a terrain grid under sparse 3D points, rejecting the points on roofs, trees and cars.
+    """Fit a terrain grid under sparse 3D points, leaving out the points on roofs, trees and cars.
 
-    ``xyz``: (3, N) float world points (E, N, height) in ``crs`` (metres); non-finite points are
-    dropped. The grid has square cells of ``res`` metres covering ``bounds`` (w, s, e, n), by default
-    the points' bounds plus :data:`DTM_PAD_CELLS` cells; points outside ``bounds`` are ignored.
+    ``xyz``: (3, N) float world points (E, N, height) in ``crs`` (metres), e.g. the sparse points of a
+    bundle adjustment; non-finite points are dropped. The grid has square cells of ``res`` metres
+    covering ``bounds`` (w, s, e, n), by default the points' bounds plus :data:`DTM_PAD_CELLS` cells;
+    points outside it are ignored.
 
     The node heights h (one per cell centre, read bilinearly as :func:`height_at` does) minimise
-    ``Σ w_p (z_p − h(e_p, n_p))² + μ Σ (h_xx² + 2 h_xy² + h_yy²)`` (thin plate). ``smoothness``
-    (metres) sets μ: terrain wavelengths shorter than about 2π × ``smoothness`` are damped by more
-    than half, whatever ``res`` and the point density. Cells without points are filled by the thin
-    plate (minimum-curvature interpolation, linear extrapolation towards the borders).
+    ``Σ w_p (z_p − h(e_p, n_p))² + μ Σ (h_xx² + 2 h_xy² + h_yy²)`` (thin plate), by multigrid-
+    preconditioned conjugate gradients. ``smoothness`` (metres) sets μ: terrain wavelengths shorter
+    than about 2π × ``smoothness`` are damped by more than half, whatever ``res`` and the point
+    density. Cells without points are filled by the thin plate (minimum-curvature interpolation,
+    linear extrapolation towards the borders): the heights are finite everywhere.
 
-    The weights are reweighted asymmetrically, the ground being the lower envelope: points more than
-    ``above_tolerance`` metres above the surface get weight 0 (tapered from half of it), points
-    below keep full weight up to a Tukey cap on gross low outliers (:func:`_ground_weights`). Up to
-    ``iterations`` solves per stage: first on a stiff surface (:data:`CLASSIFY_SMOOTHNESS`), on a
-    coarser copy of the grid, then with ``smoothness`` from there up to the full grid.
+    The weights w are reweighted asymmetrically, the ground being the lower envelope: points more
+    than ``above_tolerance`` metres above the surface get weight 0 (tapered from half of it), points
+    below keep full weight up to a Tukey cap on outliers (:func:`_ground_weights`). The surface
+    starts low, from seeds, and climbs the ground coarse to fine (:data:`SEED_CELL`,
+    :data:`CLIMB_TOLERANCE`), at most ``iterations`` solves per grid. Known limits: roofs wider
+    than ≈ SEED_CELL with no ground point under them, objects lower than ``above_tolerance`` and
+    ground steeper than ≈ CLIMB_TOLERANCE × ``above_tolerance`` per PYRAMID_TOP_RES far from the
+    seeds, sharp ridges and banks narrower than 2π × ``smoothness`` (cut).
 
-    Returns the :class:`Terrain` (float32 heights, finite everywhere) and a JSON-able report.
+    Returns the :class:`Terrain` (float32 heights) and a JSON-able report: ``points`` (columns of
+    ``xyz``), ``points_used`` (finite, inside), ``rejected_above`` / ``rejected_below`` (of those,
+    above the tolerance / below the cap at the end), ``rms_ground_m`` (residuals of the others),
+    ``iterations`` (solves on the full grid), ``coarse_iterations`` (seeds, then coarser grids),
+    ``converged``, ``grid_shape`` (rows, cols), ``res_m``.
     Raises ``ValueError`` for a bad array, parameter or grid, :class:`ReconstructionError` when
     fewer than :data:`MIN_DTM_POINTS` usable points remain.
     """
-    if not (res > 0 and smoothness >= 0 and above_tolerance > 0 and iterations >= 1):
-        raise ValueError("fit_dtm needs res > 0, smoothness >= 0, above_tolerance > 0 and iterations >= 1")
+    if not (res > 0 and smoothness > 0 and above_tolerance > 0 and iterations >= 1):
+        raise ValueError("fit_dtm needs res > 0, smoothness > 0, above_tolerance > 0 and iterations >= 1")
     points = _finite_points(xyz)
     grid = _dtm_grid(crs, points, res, bounds)
     points = points[:, _inside(grid, points)]
@@ -373,29 +395,99 @@ def _pyramid(grid: Grid, top_res: float) -> list[Grid]:
 
 def _coarse_to_fine(grid: Grid, e: np.ndarray, n: np.ndarray, z: np.ndarray, smoothness: float,
                     tolerance: float, iterations: int) -> list[_Fit]:
-    """Reweighted fits of heights ``z`` (N,) at world ``e``, ``n`` (N,): the classification on the
-    coarsest copy of ``grid`` (:data:`CLASSIFY_SMOOTHNESS`), then on each finer copy with
-    ``smoothness``, each started from the heights and weights of the previous fit; ``grid``'s last."""
-    stiff = max(smoothness, CLASSIFY_SMOOTHNESS)
-    levels = _pyramid(grid, stiff / 2)
-    loose = max(tolerance, CLASSIFY_TOLERANCE)
-    stages = [(levels[0], stiff, loose)] + [(level, smoothness, tolerance) for level in levels[1:]]
-    if len(levels) == 1:
-        stages.append((grid, smoothness, tolerance))
+    """The fits of heights ``z`` (N,) at world ``e``, ``n`` (N,) (see :data:`SEED_CELL`): of the
+    seeds on the coarsest copy of ``grid``, of all points climbing from there on the same grid, then
+    on each finer copy up to ``grid``, each from the heights and weights of the previous one."""
+    levels = _pyramid(grid, PYRAMID_TOP_RES)
     density = _point_density(e, n, grid.res)
-    fits: list[_Fit] = []
-    for k, (level, ell, above) in enumerate(stages):
+    cell = max(grid.res, DECLUSTER / np.sqrt(density))
+    keep = (~_low_outliers(e, n, z, cell)).astype(np.float64)
+    cells = _cells(e, n, cell)
+    density *= (cells.max() + 1) / len(cells)      # occupied squares per m²: each weighs about 1
+    top = levels[0]
+    fits = [_seed_fit(top, e, n, z, keep, iterations)]
+    obs, climb = _Bilinear.at(top, e, n), tolerance * CLIMB_TOLERANCE
+    w = _declustered(_ground_weights(z - obs(fits[0].h), climb)[0] * keep, cells)
+    fits.append(_reweighted_fit(obs, z, top.shape, _smoothness_weight(density, smoothness, top.res), climb,
+                                CLIMB_ITERATIONS * iterations, (fits[0].h, w), keep, cells))
+    for coarse, level in list(zip(levels, levels[1:])) or [(top, top)]:
         obs = _Bilinear.at(level, e, n)
-        start = None if k == 0 else (_Bilinear.centres(stages[k - 1][0], level)(fits[-1].h), fits[-1].w)
-        mu = _smoothness_weight(density, ell, level.res)
-        fits.append(_reweighted_fit(obs, z, level.shape, mu, above, iterations, start))
+        h = _Bilinear.centres(coarse, level)(fits[-1].h)
+        fits.append(_reweighted_fit(obs, z, level.shape, _smoothness_weight(density, smoothness, level.res),
+                                    tolerance, iterations, (h, fits[-1].w), keep, cells))
     return fits
 
 
+def _seed_fit(grid: Grid, e: np.ndarray, n: np.ndarray, z: np.ndarray, keep: np.ndarray,
+              iterations: int) -> _Fit:
+    """The stiff fit of the seeds (:data:`SEED_CELL`) among the points ``e``, ``n``, ``z`` (N,) with
+    ``keep`` (N,) non-zero on ``grid``; its residuals and weights are the seeds' only."""
+    kept = np.flatnonzero(keep)
+    seeds = kept[_seeds(e[kept], n[kept], z[kept], SEED_CELL)]
+    density = _point_density(e[seeds], n[seeds], SEED_CELL)
+    mu = _smoothness_weight(density, SEED_SMOOTHNESS, grid.res)
+    return _reweighted_fit(_Bilinear.at(grid, e[seeds], n[seeds]), z[seeds], grid.shape, mu, SEED_TOLERANCE,
+                           iterations, None)
+
+
+def _low_outliers(e: np.ndarray, n: np.ndarray, z: np.ndarray, cell: float) -> np.ndarray:
+    """(N,) bool: points more than :data:`LOW_STEP` metres below the second lowest other point of
+    their ``cell`` square and the 8 squares around: gross matching errors, alone or in pairs (three
+    low points together are a hollow, and ground beside a roof still has other ground near it)."""
+    col = np.floor(e / cell).astype(np.int64)
+    row = np.floor(n / cell).astype(np.int64)
+    col, row = col - col.min() + 1, row - row.min() + 1           # a ring of empty squares around
+    rows, cols = row.max() + 2, col.max() + 2
+    key = row * cols + col
+    order = np.lexsort((z, key))
+    starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
+    rank = np.arange(len(z)) - np.repeat(starts, np.diff(np.r_[starts, len(z)]))
+    lowest = np.full((3, rows * cols), np.inf)                    # the three lowest of each square
+    for k in range(3):
+        pick = order[rank == k]
+        lowest[k, key[pick]] = z[pick]
+    lowest = lowest.reshape(3, rows, cols)
+    block = np.concatenate([lowest[:, 1 + dr: rows - 1 + dr, 1 + dc: cols - 1 + dc]
+                            for dr in (-1, 0, 1) for dc in (-1, 0, 1)])
+    block = np.partition(block, 2, axis=0)                        # the three lowest of each 3 × 3 block
+    second, third = block[1][row - 1, col - 1], block[2][row - 1, col - 1]
+    # a point at most the block's second lowest has the third as the second lowest of the others
+    return (z <= second) & (z < third - LOW_STEP)
+
+
+def _seeds(e: np.ndarray, n: np.ndarray, z: np.ndarray, cell: float) -> np.ndarray:
+    """Indices of one low point per ``cell`` × ``cell`` square of world ``e``, ``n`` (N,): the one at
+    the :data:`SEED_QUANTILE` of the heights ``z`` (N,) there, the second lowest at least (so that a
+    few low outliers missed by :func:`_low_outliers` are passed over)."""
+    key = _cells(e, n, cell)
+    order = np.lexsort((z, key))
+    _, first, counts = np.unique(key[order], return_index=True, return_counts=True)
+    rank = np.minimum(np.maximum(np.ceil(SEED_QUANTILE * counts).astype(np.int64) - 1, 1), counts - 1)
+    return order[first + rank]
+
+
+def _cells(e: np.ndarray, n: np.ndarray, size: float) -> np.ndarray:
+    """(N,) int64: which ``size`` × ``size`` square (numbered from 0) each world point ``e``, ``n`` is in."""
+    col = np.floor(e / size).astype(np.int64)
+    row = np.floor(n / size).astype(np.int64)
+    key = (row - row.min()) * (col.max() - col.min() + 1) + col - col.min()
+    return np.unique(key, return_inverse=True)[1].ravel()
+
+
+def _declustered(w: np.ndarray, cells: np.ndarray | None) -> np.ndarray:
+    """Weights ``w`` (N,) scaled so that the points of no square of ``cells`` (N,) weigh more than 1 in all."""
+    if cells is None:
+        return w
+    totals = np.bincount(cells, w)
+    return w / np.maximum(totals, 1.0)[cells]
+
+
 def _reweighted_fit(obs: _Bilinear, z: np.ndarray, shape: tuple[int, int], mu: float, tolerance: float,
-                    iterations: int, start: tuple[np.ndarray, np.ndarray] | None) -> _Fit:
+                    iterations: int, start: tuple[np.ndarray, np.ndarray] | None,
+                    keep: np.ndarray | None = None, cells: np.ndarray | None = None) -> _Fit:
     """Iteratively reweighted thin-plate fit of heights ``z`` (N,) on a ``shape`` node grid, from
-    ``start`` = (flat node heights, point weights (N,)) or from an unweighted fit."""
+    ``start`` = (flat node heights, point weights (N,)) or from an unweighted fit. The weights are
+    :func:`_ground_weights` times ``keep`` (N,), declustered over ``cells`` (N,) if given."""
     regulariser = {d: mu * q for d, q in _thin_plate(shape).items()}
     regulariser[0] = regulariser[0] * (1 + 1e-12)         # pins the planes if the data cannot
     h, w = start if start is not None else (np.zeros(obs.nodes), np.ones_like(z))
@@ -407,10 +499,10 @@ def _reweighted_fit(obs: _Bilinear, z: np.ndarray, shape: tuple[int, int], mu: f
             multigrid = _Multigrid(matrix, shape)
         h_new, steps = _pcg(matrix, rhs, h, multigrid)
         moved, h = float(np.abs(h_new - h).max()), h_new
-        if DEBUG: print('   moved', round(moved, 4), 'steps', steps)
         r = z - obs(h)
         w, cap = _ground_weights(r, tolerance)
-        if moved < DTM_CONVERGED and (done > 1 or start is not None):
+        w = _declustered(w if keep is None else w * keep, cells)
+        if moved < DTM_CONVERGED and done > 1:
             return _Fit(h, r, w, cap, done, True)
     return _Fit(h, r, w, cap, iterations, False)
 
@@ -420,12 +512,11 @@ def _ground_weights(r: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]
 
     Above: 1 up to ``tolerance`` / 2, a biweight taper to 0 at ``tolerance`` (roofs, trees, cars).
     Below: Tukey's biweight with cap c = max(BELOW_SIGMAS σ, BELOW_TOLERANCES × tolerance), σ the
-    robust (median) scale of the residuals below the surface (gross matching errors)."""
+    robust (median) scale of the residuals below the surface."""
     below = -r[r < 0]
     sigma = 1.4826 * float(np.median(below)) if below.size else tolerance
     cap = max(BELOW_SIGMAS * sigma, BELOW_TOLERANCES * tolerance)
-    half = tolerance / 2
-    t_above = np.clip((r - half) / half, 0.0, 1.0)
+    t_above = np.clip(2 * r / tolerance - 1, 0.0, 1.0)
     t_below = np.clip(-r / cap, 0.0, 1.0)
     return (1 - t_above**2) ** 2 * (1 - t_below**2) ** 2, cap
 

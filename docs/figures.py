@@ -1,6 +1,7 @@
 """Make the README's pictures from finished runs (see the README for the commands).
 
     python docs/figures.py ortho OUT.jpg ORTHO.tif [REFERENCE.tif]   # overview, or side by side
+    python docs/figures.py crop OUT.jpg ORTHO.tif COL ROW [WIDTH HEIGHT]   # full resolution
 """
 
 from __future__ import annotations
@@ -38,5 +39,13 @@ def main(out: str, ortho: str, reference: str | None = None, width: int = 640) -
     cv2.imwrite(out, cv2.cvtColor(row, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
 
 
+def crop(out: str, ortho: str, col: str, row: str, width: str = "1400", height: str = "1000") -> None:
+    """A window of the raster at full resolution, as it is (no resampling)."""
+    with rasterio.open(ortho) as src:
+        rgb = src.read([1, 2, 3], window=rasterio.windows.Window(int(col), int(row), int(width), int(height)))
+    cv2.imwrite(out, cv2.cvtColor(np.moveaxis(rgb, 0, 2), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+
 if __name__ == "__main__":
-    main(sys.argv[2], *sys.argv[3:]) if sys.argv[1] == "ortho" else sys.exit(__doc__)
+    commands = {"ortho": main, "crop": crop}
+    commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -1,0 +1,210 @@
+"""Full mode end to end: bundle adjustment, fitted DTM and blended mosaic against the truth and
+against NodeODM; resume after a kill; Dask gives the local pool's result; bounded memory."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rasterio
+
+from aeromap.camera import load_cameras
+from aeromap.errors import AeromapError
+from aeromap.geodesy import site_crs
+from aeromap.photos import scan
+from aeromap.pipeline import MapConfig, Mode, run_map
+from aeromap.poses import poses_from_tags, takeoff_height
+from aeromap.quality import bare_ground, measure_offsets
+from aeromap.simulate import SurveySpec, simulate
+from tests.conftest import shared
+
+#: ≈ 60 photos, GPS noise 1.5 m, angle noise 1.5° (the simulator's defaults).
+SURVEY = SurveySpec(seed=3, lines=4, photos_per_line=15, image_width=800, image_height=600, altitude=50.0)
+
+
+@pytest.fixture(scope="module")
+def full_map(tmp_path_factory):
+    root = tmp_path_factory.mktemp("full")
+    simulate(root, SURVEY)
+    report = run_map(root / "images", root / "map", MapConfig(mode=Mode.FULL))
+    return root, report
+
+
+def centre_errors(cameras, truth) -> np.ndarray:
+    _, ours = load_cameras(cameras)
+    _, true = load_cameras(truth)
+    return np.array([ours[name][1].C - true[name][1].C for name in ours])
+
+
+def gps_datum_floor(survey) -> float:
+    """Centre RMSE of the true cameras moved by the similarity that best fits them to the GPS
+    tags: how well any GPS-only placement of a perfect block can do."""
+    photos = scan(survey / "images").photos
+    crs = site_crs([p.lat for p in photos], [p.lon for p in photos])
+    tags = np.array([p.C for p in poses_from_tags(photos, crs, takeoff_height(photos))])
+    _, true = load_cameras(survey / "truth" / "poses.json")
+    truth = np.array([true[p.name][1].C for p in photos])
+    a, b = truth - truth.mean(0), tags - tags.mean(0)
+    u, s, vt = np.linalg.svd(b.T @ a)
+    d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
+    rotation, scale = u @ d @ vt, (s * np.diag(d)).sum() / (a ** 2).sum()
+    moved = scale * a @ rotation.T + tags.mean(0)
+    return float(np.sqrt(np.mean(np.sum((moved - truth) ** 2, axis=1))))
+
+
+@pytest.mark.slow
+def test_every_photo_is_registered_at_sub_pixel_error(full_map):
+    _, report = full_map
+    sfm = report["stages"]["sfm"]
+    print(f"sfm: {json.dumps({k: v for k, v in sfm.items() if k != 'rejected'})}")
+    assert report["photos_used"] == sfm["registered"] == SURVEY.lines * SURVEY.photos_per_line
+    assert report["reprojection_rms_px"] < 0.5
+    assert sfm["points"] > 5000
+
+
+@pytest.mark.slow
+def test_adjusted_camera_centres_are_within_0_3_m(full_map):
+    root, _ = full_map
+    errors = centre_errors(root / "map" / "cameras.json", root / "truth" / "poses.json")
+    rmse = float(np.sqrt(np.mean(np.sum(errors ** 2, axis=1))))
+    floor = gps_datum_floor(root)
+    print(f"camera centres: RMSE {rmse:.3f} m; a perfect block placed on the GPS alone: {floor:.3f} m")
+    assert rmse <= 0.3
+
+
+@pytest.mark.slow
+def test_orthophoto_on_bare_ground(full_map):
+    root, _ = full_map
+    truth = root / "truth"
+    offsets = measure_offsets(root / "map" / "orthophoto.tif", truth / "ortho.tif", block=64,
+                              select=bare_ground(truth / "dsm.tif", truth / "dtm.tif"))
+    gsd = SURVEY.altitude / SURVEY.camera.fx
+    print(f"bare ground: {offsets.to_dict()} (GSD {gsd:.3f} m)")
+    assert len(offsets.shifts) > 300
+    assert offsets.relative_rmse_m <= 1.5 * gsd          # the map itself: seams, DTM, blending
+    assert offsets.rmse_m <= 1.25 * gps_datum_floor(root)  # and placed as well as the GPS allows
+
+
+@pytest.mark.slow
+def test_the_dtm_follows_the_ground_not_the_roofs(full_map):
+    root, report = full_map
+    with rasterio.open(root / "map" / "dtm.tif") as ours, rasterio.open(root / "truth" / "dtm.tif") as truth:
+        from rasterio.vrt import WarpedVRT
+        with WarpedVRT(truth, crs=ours.crs, transform=ours.transform, width=ours.width,
+                       height=ours.height) as vrt:
+            diff = ours.read(1, masked=True) - vrt.read(1, masked=True)
+    datum = float(np.mean(centre_errors(root / "map" / "cameras.json", root / "truth" / "poses.json")[:, 2]))
+    inner = (diff[5:-5, 5:-5] - datum).compressed()        # the block's height error set apart
+    print(f"DTM − true DTM − datum ({datum:+.3f} m): median {np.median(inner):+.3f} m, "
+          f"p95 |.| {np.percentile(np.abs(inner), 95):.3f} m")
+    assert abs(float(np.median(inner))) < 0.1
+    assert np.percentile(np.abs(inner), 95) < 0.5
+    assert report["stages"]["terrain"]["rejected_above"] > 0
+
+
+# --------------------------------------------------------------------------- resume and Dask
+
+
+def map_small(survey, out, **options) -> dict:
+    return run_map(survey / "images", out, MapConfig(mode=Mode.FULL, resolution=0.1, **options))
+
+
+def read_ortho(out) -> np.ndarray:
+    with rasterio.open(out / "orthophoto.tif") as src:
+        return src.read()
+
+
+@pytest.fixture(scope="module")
+def small_full(small_survey, tmp_path_factory):
+    out = tmp_path_factory.mktemp("small_full")
+    return out, map_small(small_survey, out)
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_to_the_same_result(small_survey, small_full, tmp_path):
+    clean, _ = small_full
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
+                             str(small_survey / "images"), "-o", str(out), "--resolution", "0.1", "--quiet"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while not (out / "stages" / "sfm.json").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    assert (out / "stages" / "sfm.json").exists() and not (out / "stages" / "ortho.json").exists()
+    report = map_small(small_survey, out, resume=True)
+    assert report["stages"]["sfm"]["resumed"] and not report["stages"]["ortho"].get("resumed")
+    np.testing.assert_array_equal(read_ortho(out), read_ortho(clean))
+    np.testing.assert_allclose(centre_errors(out / "cameras.json", clean / "cameras.json"), 0, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_a_failed_stage_keeps_the_finished_ones(small_survey, small_full, tmp_path, monkeypatch):
+    import aeromap.pipeline
+
+    def broken(*args, **kwargs):
+        raise AeromapError("disk full")
+
+    monkeypatch.setattr(aeromap.pipeline, "blended_mosaic", broken)
+    with pytest.raises(AeromapError):
+        map_small(small_survey, tmp_path)
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["error"] == "disk full" and {"sfm", "terrain"} <= set(report["stages"])
+    assert (tmp_path / "cameras.json").exists() and (tmp_path / "dtm.tif").exists()
+
+
+@pytest.mark.slow
+def test_dask_cluster_gives_the_local_pool_result(small_survey, small_full, tmp_path):
+    clean, _ = small_full
+    report = map_small(small_survey, tmp_path, scheduler="dask", workers=2)
+    assert report["photos_used"] == 8
+    np.testing.assert_array_equal(read_ortho(tmp_path), read_ortho(clean))
+
+
+@pytest.mark.slow
+def test_memory_does_not_grow_with_the_blended_mosaic(small_survey, tmp_path):
+    """4× the output pixels; peak memory (with the worker processes) within 1.5×."""
+    peaks, pixels = {}, {}
+    for res in (0.02, 0.01):
+        out = tmp_path / str(res)
+        subprocess.run([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
+                        str(small_survey / "images"), "-o", str(out), "--resolution", str(res), "--quiet"],
+                       check=True, capture_output=True)
+        stages = json.loads((out / "report.json").read_text())["stages"]
+        peaks[res] = stages["ortho"]["peak_mb"]
+        pixels[res] = stages["ortho"]["pixels"]
+    print(f"pixels ×{pixels[0.01] / pixels[0.02]:.1f}: ortho peak {peaks[0.02]:.0f} → {peaks[0.01]:.0f} MB")
+    assert pixels[0.01] >= 3.9 * pixels[0.02]
+    assert peaks[0.01] <= 1.5 * peaks[0.02]
+
+
+# ---------------------------------------------------------------------------------- real data
+
+
+@pytest.mark.needs_shared_data
+@pytest.mark.slow
+def test_brighton_full_map_matches_nodeodm(tmp_path):
+    images = shared("brighton_beach_dji", "images")
+    reference = shared("brighton_beach_dji", "reference_nodeodm", "odm_orthophoto", "odm_orthophoto.tif")
+    report = run_map(images, tmp_path, MapConfig(mode=Mode.FULL, resolution=0.1))
+    sfm = report["stages"]["sfm"]
+    assert report["photos_used"] == sfm["registered"] == 18
+    assert report["reprojection_rms_px"] <= 0.8
+    offsets = measure_offsets(tmp_path / "orthophoto.tif", reference, res=0.5, block=32)
+    print(f"Brighton full vs NodeODM: {offsets.to_dict()}; sfm {sfm}")
+    assert np.hypot(*offsets.median_m) <= 0.5
+    assert len(offsets.shifts) >= 12
+
+
+@pytest.mark.needs_shared_data
+@pytest.mark.slow
+def test_seneca_fixed_wing_without_attitude(tmp_path):
+    report = run_map(shared("seneca_fixedwing_nir", "images"), tmp_path, MapConfig(mode=Mode.FULL, resolution=0.25))
+    print(f"Seneca: {report['stages']['sfm']}")
+    assert report["stages"]["sfm"]["registered"] >= 30
+    with rasterio.open(tmp_path / "orthophoto.tif") as src:
+        assert src.crs.to_epsg() == 32617
+        assert np.count_nonzero(src.read(4, out_shape=(src.height // 8, src.width // 8))) > 0.5 * src.height * src.width / 64
