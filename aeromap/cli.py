@@ -179,9 +179,10 @@ def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: f
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
 @click.option("--cameras", type=click.Path(path_type=Path), help="Poses and cameras from a cameras.json.")
 @click.option("--resume", is_flag=True, help="Keep the stages a previous run into OUT finished.")
-@click.option("--scheduler", help="Where per-photo work runs: local (default), serial, dask, "
-                                  "or a Dask scheduler address (tcp://host:8786).")
-@click.option("--workers", type=int, help="Worker processes (default: all cores).")
+@click.option("--scheduler", help="Where per-photo work runs: local (a process pool, the default), "
+                                  "serial, dask, or a Dask scheduler address (tcp://host:8786).")
+@click.option("--workers", type=int, help="Workers; alone, a Dask LocalCluster of that many "
+                                          "(default: a local pool on all cores).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @friendly_errors
 def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, ground_height, cameras,
@@ -196,6 +197,8 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, ground_
     """
     from aeromap.pipeline import MapConfig, Mode, run_map
 
+    if workers is not None and scheduler is None:
+        scheduler = "dask"
     config = MapConfig(Mode(mode), resolution, dem, ground_height, cameras, resume=resume,
                        scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:

@@ -134,7 +134,7 @@ def overlap_stats(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], in
     the sum of photo ``i``'s channel ``c`` over the pixels both ``i`` and ``j`` see, and to
     ``out_counts[i, j]`` (n, n, float or int) the number of those pixels (the diagonal gets each
     photo's own sums and counts; :func:`solve_gains` ignores it). Patch values off ``valid`` are
-    never used (NaN is fine). Two matrix products over all pixels, no loop over pairs.
+    never used (NaN is fine). Matrix products (BLAS) over all pixels, no loop over pairs.
     Means for :func:`solve_gains` are ``out_sums / out_counts[..., None]`` (see
     :func:`overlap_means`).
     """
@@ -143,12 +143,12 @@ def overlap_stats(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], in
         raise ValueError("overlap_stats: index must not repeat a photo")
     if len(idx) == 0:
         return
-    v = np.stack([m.reshape(-1) for m in valid]).astype(np.float32)                  # (P, m)
+    v = np.stack([m.reshape(-1) for m in valid]).astype(np.float64)                  # (P, m)
     sel = np.ix_(idx, idx)
     out_counts[sel] += (v @ v.T).astype(out_counts.dtype)
     for c in range(patches[0].shape[-1]):
         x = np.stack([np.where(m, p[..., c], 0).reshape(-1) for p, m in zip(patches, valid)])   # (P, m)
-        out_sums[sel + (c,)] += x.astype(np.float32) @ v.T
+        out_sums[sel + (c,)] += x.astype(np.float64) @ v.T
 
 
 def overlap_means(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:

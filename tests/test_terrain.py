@@ -98,7 +98,7 @@ def test_dtm_fills_a_hole_smoothly():
     assert hole.sum() > 150
     err = (terrain.heights - ground(ee, nn))[hole]
     assert np.isfinite(err).all()
-    assert np.abs(err).max() < 0.15                           # measured 0.05–0.07; a plane would be 0.11 off
+    assert np.abs(err).max() < 0.1        # measured 0.05–0.07; the best plane through the truth there: 0.11
     assert report["rejected_above"] == 0 and report["rejected_below"] == 0
 
 
