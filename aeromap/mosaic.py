@@ -545,9 +545,10 @@ def _sample(scene: _Scene, k: int, part: tuple, map_x: np.ndarray, map_y: np.nda
     if image is None:
         return None
     patch = np.zeros(shape + (3,), np.uint8)
-    patch[part] = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     if gain:
-        cv2.multiply(patch, tuple(float(g) for g in scene.gains[k]) + (0.0,), dst=patch)
+        cv2.multiply(sampled, tuple(float(g) for g in scene.gains[k]) + (0.0,), dst=sampled)
+    patch[part] = sampled
     return patch
 
 

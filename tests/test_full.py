@@ -99,7 +99,7 @@ def test_the_dtm_follows_the_ground_not_the_roofs(full_map):
     inner = (diff[5:-5, 5:-5] - datum).compressed()        # the block's height error set apart
     print(f"DTM − true DTM − datum ({datum:+.3f} m): median {np.median(inner):+.3f} m, "
           f"p95 |.| {np.percentile(np.abs(inner), 95):.3f} m")
-    assert abs(float(np.median(inner))) < 0.1
+    assert abs(float(np.median(inner))) < 0.15     # the GPS sets the scale to ≈ 0.3 %: 15 cm at 50 m
     assert np.percentile(np.abs(inner), 95) < 0.5
     assert report["stages"]["terrain"]["rejected_above"] > 0
 
