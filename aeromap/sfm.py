@@ -112,11 +112,12 @@ def feature_reduction(width: int, feature_width: int) -> int:
 def extract_features(path: Path, reduction: int = 2, max_features: int = 8000,
                      contrast: float = 0.01) -> Features:
     """SIFT features of the photo at ``path``, decoded at 1/``reduction`` (a top-level function,
-    so that it runs in worker processes)."""
+    so that it runs in worker processes); none if it cannot be decoded."""
     flags = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4}
     gray = cv2.imread(str(path), flags[reduction] | cv2.IMREAD_IGNORE_ORIENTATION)
-    if gray is None:
-        raise ReconstructionError(f"{path}: cannot decode the image")
+    if gray is None:                       # reported as matching no other photo, not fatal
+        log.warning("%s: cannot decode the image, no features", path)
+        return Features(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8))
     sift = cv2.SIFT_create(contrastThreshold=contrast)
     keypoints = sift.detect(gray, None)
     keypoints = [keypoints[i] for i in np.argsort([-k.size for k in keypoints], kind="stable")[:max_features]]
@@ -250,10 +251,9 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
     by_name = {f.name: f for f in frames}
     adjusted = to_frames(rec, by_name, origin)
     xyz, errors = sparse_points(rec, origin)
-    move = fuse_datum(adjusted, by_name, priors)
-    adjusted, xyz = [move.frame(f) for f in adjusted], move.points(xyz)
+    adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
     report = {"pairs": len(pairs), "registered": len(adjusted), "points": int(xyz.shape[1]),
-              **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": move.degrees,
+              **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": round(turned, 4),
               "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()})}
     return Reconstruction(adjusted, xyz, errors, report)
 
@@ -378,6 +378,20 @@ class RigidMove:
         return replace(f, pose=Pose(C, self.R @ f.pose.R_wc))
 
 
+def place_on_datum(adjusted: list[Frame], xyz: np.ndarray, tagged: dict[str, Frame],
+                   priors: dict[str, Prior]) -> tuple[list[Frame], np.ndarray, float]:
+    """The block (frames and points (3, N)) moved by :func:`fuse_datum`, applied again while it
+    still turns it (it is linearised), and the total turn in degrees."""
+    turned = 0.0
+    for _ in range(DATUM_ITERATIONS):
+        move = fuse_datum(adjusted, tagged, priors)
+        adjusted, xyz = [move.frame(f) for f in adjusted], move.points(xyz)
+        turned += move.degrees
+        if move.degrees < 0.01:
+            break
+    return adjusted, xyz, turned
+
+
 def fuse_datum(adjusted: list[Frame], tagged: dict[str, Frame], priors: dict[str, Prior]) -> RigidMove:
     """The rigid motion of the adjusted block that best agrees with the tags' positions and, where
     photos carry them, attitudes, each weighted by its accuracy.
@@ -388,8 +402,8 @@ def fuse_datum(adjusted: list[Frame], tagged: dict[str, Frame], priors: dict[str
     minimise Σ |ω × r_i + t − (G_i − C_i)|²_Σi + Σ |ω − ω_i|² / σa² over (ω, t), with
     r_i = C_i − centroid and ω_i the rotation vector of R_tag,i R_i^T.
 
-    Attitudes more than :data:`ATTITUDE_GATE_DEG` from the block's are outliers (a yaw tag off by
-    180°); an axis on which the attitudes' mean disagrees with the GPS's rotation by more than
+    Attitudes more than :data:`ATTITUDE_GATE_DEG` from the photos' median are outliers (a yaw tag
+    off by 180°); an axis on which the attitudes' mean disagrees with the GPS's rotation by more than
     :data:`ATTITUDE_AGREEMENT_SIGMA` (a compass bias, say) keeps the GPS's alone.
     """
     C = np.array([f.pose.C for f in adjusted])
@@ -404,7 +418,7 @@ def fuse_datum(adjusted: list[Frame], tagged: dict[str, Frame], priors: dict[str
     omega_gps = np.linalg.lstsq(normal, rhs, rcond=None)[0][:3]
     info, omega = _attitude_rotation(adjusted, tagged, priors)
     if info is not None:
-        cov_gps = np.diag(np.linalg.pinv(normal))[:3]
+        cov_gps = np.diag(np.linalg.inv(normal + 1e-12 * np.eye(6)))[:3]   # huge where GPS cannot tell
         agree = np.abs(omega - omega_gps) <= ATTITUDE_AGREEMENT_SIGMA * np.sqrt(cov_gps + 1 / info)
         normal[:3, :3] += np.diag(np.where(agree, info, 0.0))
         rhs[:3] += np.where(agree, info * omega, 0.0)
@@ -412,8 +426,13 @@ def fuse_datum(adjusted: list[Frame], tagged: dict[str, Frame], priors: dict[str
     return RigidMove(cv2.Rodrigues(x[:3])[0], x[3:], centre)
 
 
-#: Photos whose attitude tag is farther than this from the adjusted attitude are left out (degrees).
+#: Photos whose attitude tag disagrees with the adjusted attitude by more than this beyond the
+#: photos' median disagreement are left out (degrees): a yaw tag 180° off, say.
 ATTITUDE_GATE_DEG = 10.0
+
+#: :func:`fuse_datum` is linearised: it is applied again, up to this many times, until it turns
+#: the block by less than 0.01° (a single flight line can leave the mapper tens of degrees off).
+DATUM_ITERATIONS = 5
 
 #: An axis of the attitudes' rotation is used only if it agrees with the GPS's within this many
 #: sigma. Strict on purpose: a biased compass that gets in turns the whole map, while leaving a
@@ -425,19 +444,18 @@ def _attitude_rotation(adjusted: list[Frame], tagged: dict[str, Frame], priors: 
                        ) -> tuple[np.ndarray | None, np.ndarray]:
     """The block rotation that the attitude tags say (rotation vector (3,), world frame) and its
     information per axis (3,), 1 / variance of the mean of the photos' rotations, taking the
-    larger of the tags' stated and observed scatter: ``(None, 0)`` without usable attitudes."""
-    sigmas, omegas = [], []
-    for f in adjusted:
-        sigma = priors[f.name].sigma_attitude
-        if sigma is None:
-            continue
-        w = cv2.Rodrigues(tagged[f.name].pose.R_wc @ f.pose.R_wc.T)[0].ravel()
-        if np.degrees(np.linalg.norm(w)) <= ATTITUDE_GATE_DEG:
-            sigmas.append(np.radians(sigma))
-            omegas.append(w)
-    if len(omegas) < 3:
+    larger of the tags' stated and observed scatter: ``(None, 0)`` without usable attitudes.
+    Photos farther than :data:`ATTITUDE_GATE_DEG` from the photos' median rotation are left out."""
+    tagged_attitude = [f for f in adjusted if priors[f.name].sigma_attitude is not None]
+    if len(tagged_attitude) < 3:
         return None, np.zeros(3)
-    omegas = np.array(omegas)
+    omegas = np.array([cv2.Rodrigues(tagged[f.name].pose.R_wc @ f.pose.R_wc.T)[0].ravel()
+                       for f in tagged_attitude])
+    sigmas = np.radians([priors[f.name].sigma_attitude for f in tagged_attitude])
+    inliers = np.degrees(np.linalg.norm(omegas - np.median(omegas, axis=0), axis=1)) <= ATTITUDE_GATE_DEG
+    if inliers.sum() < 3:
+        return None, np.zeros(3)
+    omegas, sigmas = omegas[inliers], sigmas[inliers]
     variance = np.maximum(np.mean(np.square(sigmas)), omegas.var(axis=0, ddof=1))
     return len(omegas) / variance, omegas.mean(axis=0)
 

@@ -11,7 +11,7 @@ import pytest
 from aeromap.camera import Camera, Pose
 from aeromap.ortho import Frame
 from aeromap.sfm import (COLMAP_SHIFT, Prior, _colmap_camera, _pose, feature_reduction, fuse_datum,
-                         select_pairs, to_camera)
+                         place_on_datum, select_pairs, to_camera)
 
 CAMERA = Camera(1600, 1200, 1210.0, 1205.0, 801.3, 598.7, -0.03, 0.008, 0.0004, -0.0003)
 DOWN = np.diag([1.0, -1.0, -1.0])          # camera looking straight down, image top to the north
@@ -116,3 +116,14 @@ def test_attitudes_help_the_gps_and_a_biased_compass_is_left_out():
     flip = cv2.Rodrigues(np.radians([0.0, 0.0, 180.0]))[0]
     flipped[name] = replace(noisy[name], pose=Pose(noisy[name].pose.C, flip @ noisy[name].pose.R_wc))
     assert abs(fuse_datum(truth, flipped, priors).degrees - fuse_datum(truth, noisy, priors).degrees) < 0.1
+
+
+def test_a_single_flight_line_rolled_by_the_mapper_is_set_level_by_the_attitudes():
+    """GPS cannot fix the roll of a block about its one flight line; the attitude tags can."""
+    truth = grid_frames(rows=1, cols=8)
+    tagged = {f.name: f for f in truth}
+    adjusted = rotate_block(truth, np.array([40.0, 0.0, 0.0]), np.zeros(3))    # about the line (east)
+    priors = {f.name: Prior(1.5, 0.3, 1.5) for f in truth}
+    fixed, _, turned = place_on_datum(adjusted, np.zeros((3, 0)), tagged, priors)
+    tilt = max(np.degrees(np.linalg.norm(cv2.Rodrigues(f.pose.R_wc @ t.pose.R_wc.T)[0])) for f, t in zip(fixed, truth))
+    assert tilt < 0.1 and turned == pytest.approx(40.0, abs=0.5)
