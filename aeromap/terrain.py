@@ -12,13 +12,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyamg
 import rasterio
 import scipy.sparse as sparse
-from scipy.sparse.linalg import cg
 from numba import njit
 from rasterio.enums import Resampling
 from rasterio.warp import calculate_default_transform, reproject
+from scipy.sparse.linalg import splu
 from scipy.spatial import ConvexHull, QhullError
 
 from aeromap.camera import check_points
@@ -148,10 +147,16 @@ BELOW_SIGMAS = 5.0
 BELOW_TOLERANCES = 2.0
 #: The reweighting on a grid stops once no node moves more than this between two solves (m).
 DTM_CONVERGED = 0.005
-#: Each solve stops once the residual is this small relative to the right-hand side.
-SOLVE_TOLERANCE = 1e-8
-#: Preconditioned conjugate-gradient iterations per solve before giving up (a handful are needed).
-MAX_SOLVE_ITERATIONS = 200
+#: Conjugate gradients stop once a step moves no node more than this (m): error ≲ 1 mm.
+PCG_STEP = 5e-4
+#: Conjugate-gradient iterations per solve before giving up (10–30 are needed).
+MAX_PCG_ITERATIONS = 300
+#: The multigrid preconditioner is rebuilt when a solve needed more conjugate-gradient steps than this.
+REBUILD_AFTER = 12
+#: Multigrid: levels are coarsened down to this many nodes, then solved directly.
+COARSEST_NODES = 2500
+#: Multigrid: l1-Jacobi sweeps before and after each coarse correction.
+SMOOTHING_SWEEPS = 2
 
 
 def fit_dtm(xyz: np.ndarray, crs, res: float, bounds: tuple[float, float, float, float] | None = None,
@@ -173,13 +178,12 @@ def fit_dtm(xyz: np.ndarray, crs, res: float, bounds: tuple[float, float, float,
 
     The weights w are reweighted asymmetrically, the ground being the lower envelope: points more
     than ``above_tolerance`` metres above the surface get weight 0 (tapered from half of it), points
-    below keep full weight up to a Tukey cap on outliers (:func:`_ground_weights`); gross low
-    outliers are left out first and dense clusters cannot outvote the ground (:data:`LOW_STEP`,
-    :data:`DECLUSTER`). The surface starts low, from seeds, and climbs the ground, coarse to fine
-    (:data:`SEED_CELL`, :data:`CLIMB_TOLERANCE`), at most ``iterations`` solves per grid.
-    Known limits: roofs many SEED_CELL squares wide (60 m is fine) can hold the surface up; objects
-    less than ``above_tolerance`` high stay in; banks and ridges sharper than the thin plate
-    follows are cut, and so may be steep slopes far from any seed.
+    below keep full weight up to a Tukey cap on outliers (:func:`_ground_weights`). The surface
+    starts low, from seeds, and climbs the ground coarse to fine (:data:`SEED_CELL`,
+    :data:`CLIMB_TOLERANCE`), at most ``iterations`` solves per grid. Known limits: roofs wider
+    than ≈ SEED_CELL with no ground point under them, objects lower than ``above_tolerance`` and
+    ground steeper than ≈ CLIMB_TOLERANCE × ``above_tolerance`` per PYRAMID_TOP_RES far from the
+    seeds, sharp ridges and banks narrower than 2π × ``smoothness`` (cut).
 
     Returns the :class:`Terrain` (float32 heights) and a JSON-able report: ``points`` (columns of
     ``xyz``), ``points_used`` (finite, inside), ``rejected_above`` / ``rejected_below`` (of those,
@@ -487,12 +491,13 @@ def _reweighted_fit(obs: _Bilinear, z: np.ndarray, shape: tuple[int, int], mu: f
     regulariser = {d: mu * q for d, q in _thin_plate(shape).items()}
     regulariser[0] = regulariser[0] * (1 + 1e-12)         # pins the planes if the data cannot
     h, w = start if start is not None else (np.zeros(obs.nodes), np.ones_like(z))
-    preconditioner = None
+    multigrid, steps = None, 0
     for done in range(1, iterations + 1):
         data, rhs = obs.normal_equations(w, z)
         matrix = _symmetric({d: q + data.get(d, 0.0) for d, q in regulariser.items()})
-        preconditioner = preconditioner or _preconditioner(matrix)
-        h_new = _solve(matrix, rhs, h, preconditioner)
+        if multigrid is None or steps > REBUILD_AFTER:      # the weights have drifted from it
+            multigrid = _Multigrid(matrix, shape)
+        h_new, steps = _pcg(matrix, rhs, h, multigrid)
         moved, h = float(np.abs(h_new - h).max()), h_new
         r = z - obs(h)
         w, cap = _ground_weights(r, tolerance)
@@ -516,20 +521,71 @@ def _ground_weights(r: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]
     return (1 - t_above**2) ** 2 * (1 - t_below**2) ** 2, cap
 
 
-def _preconditioner(matrix: sparse.csr_matrix):
-    """pyamg's smoothed-aggregation multigrid for an SPD (nodes, nodes) ``matrix``, as a
-    preconditioner: built once per grid and kept while the weights change (they change little)."""
-    return pyamg.smoothed_aggregation_solver(matrix, symmetry="symmetric").aspreconditioner(cycle="V")
+def _pcg(matrix: sparse.csr_matrix, b: np.ndarray, x: np.ndarray, multigrid: "_Multigrid",
+         ) -> tuple[np.ndarray, int]:
+    """Solve the SPD system ``matrix`` x = ``b`` (nodes,) by preconditioned conjugate gradients from
+    ``x``, until a step moves no node more than :data:`PCG_STEP` metres; also the steps taken."""
+    x = x.copy()
+    r = b - matrix @ x
+    z = multigrid.cycle(r)
+    p, rz = z, float(r @ z)
+    for step in range(1, MAX_PCG_ITERATIONS + 1):
+        if not rz > 0:                          # exact already
+            return x, step
+        q = matrix @ p
+        alpha = rz / float(p @ q)
+        x += alpha * p
+        if abs(alpha) * np.abs(p).max() < PCG_STEP:
+            return x, step
+        r -= alpha * q
+        z = multigrid.cycle(r)
+        rz, rz_old = float(r @ z), rz
+        p = z + (rz / rz_old) * p
+    raise ReconstructionError(f"the DTM solve did not converge in {MAX_PCG_ITERATIONS} iterations")
 
 
-def _solve(matrix: sparse.csr_matrix, b: np.ndarray, x: np.ndarray, preconditioner) -> np.ndarray:
-    """Solve the SPD system ``matrix`` x = ``b`` (nodes,) from ``x`` by preconditioned conjugate
-    gradients (a few iterations on any grid size, where a direct sparse solve of a 500 × 500 grid
-    takes seconds)."""
-    x, info = cg(matrix, b, x0=x, rtol=SOLVE_TOLERANCE, maxiter=MAX_SOLVE_ITERATIONS, M=preconditioner)
-    if info != 0:
-        raise ReconstructionError(f"the DTM solve did not converge in {MAX_SOLVE_ITERATIONS} iterations")
-    return x
+class _Multigrid:
+    """A symmetric V-cycle for an SPD (nodes, nodes) matrix on a (rows, cols) node grid, used as the
+    conjugate-gradient preconditioner: Galerkin coarse levels PᵀMP from bilinear prolongation P,
+    l1-Jacobi smoothing, a sparse LU on the coarsest level (≤ :data:`COARSEST_NODES` nodes)."""
+
+    def __init__(self, matrix: sparse.csr_matrix, shape: tuple[int, int]):
+        self.levels: list[tuple[sparse.csr_matrix, np.ndarray, sparse.csr_matrix]] = []
+        while matrix.shape[0] > COARSEST_NODES and max(shape) >= 5:
+            prolong, shape = _prolongation(shape)
+            self.levels.append((matrix, 1.0 / np.asarray(abs(matrix).sum(axis=1)).ravel(), prolong))
+            matrix = (prolong.T @ matrix @ prolong).tocsr()
+        self.coarsest = splu(sparse.csc_matrix((matrix.data, matrix.indices, matrix.indptr)))  # symmetric
+
+    def cycle(self, b: np.ndarray, level: int = 0) -> np.ndarray:
+        """An approximate solution (nodes,) of M x = ``b`` on ``level``."""
+        if level == len(self.levels):
+            return self.coarsest.solve(b)
+        matrix, scale, prolong = self.levels[level]
+        x = scale * b
+        for _ in range(SMOOTHING_SWEEPS - 1):
+            x += scale * (b - matrix @ x)
+        x += prolong @ self.cycle(prolong.T @ (b - matrix @ x), level + 1)
+        for _ in range(SMOOTHING_SWEEPS):
+            x += scale * (b - matrix @ x)
+        return x
+
+
+def _prolongation(shape: tuple[int, int]) -> tuple[sparse.csr_matrix, tuple[int, int]]:
+    """Bilinear interpolation (fine nodes, coarse nodes) from every other node, and the coarse shape;
+    a dimension under 5 nodes is kept as it is."""
+    ones = [_prolongation_1d(k) if k >= 5 else sparse.identity(k, format="csr") for k in shape]
+    return sparse.kron(ones[0], ones[1]).tocsr(), (ones[0].shape[1], ones[1].shape[1])
+
+
+def _prolongation_1d(k: int) -> sparse.csr_matrix:
+    """(k, k // 2 + 1): even nodes copy a coarse node, odd nodes average their two."""
+    i = np.arange(k)
+    odd = i[1::2]
+    rows = np.concatenate([i[::2], odd, odd])
+    cols = np.concatenate([i[::2] // 2, odd // 2, odd // 2 + 1])
+    vals = np.concatenate([np.ones((k + 1) // 2), np.full(2 * odd.size, 0.5)])
+    return sparse.csr_matrix((vals, (rows, cols)), shape=(k, k // 2 + 1))
 
 
 def _dtm_report(points: int, fits: list[_Fit], tolerance: float, grid: Grid) -> dict:
