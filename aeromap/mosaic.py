@@ -39,6 +39,7 @@ import rasterio
 from numba import njit
 from rasterio.windows import Window
 
+from aeromap.execute import SerialExecutor
 from aeromap.ortho import GDAL_CACHE_MB, Frame, PhotoCache, project_grid, reduction_for, seen_bounds
 from aeromap.rasters import CogWriter, Grid
 from aeromap.terrain import Terrain
@@ -457,21 +458,19 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
     scene = _Scene([f for f, _ in seen], [b for _, b in seen], np.ones((len(seen), 3)))
     scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g)
-    workers = executor.workers if executor is not None else 1
-    job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / workers,
+    executor = executor or SerialExecutor()
+    job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / executor.workers,
                window_pad(config.edge_clip, config.levels), config)
     windows = list(grid.windows(config.block))
     tasks = [(job, window) for window in windows]
-    results = executor.map(_blend_task, tasks, progress=progress) if executor is not None else map(_blend_task, tasks)
+    results = executor.map(_blend_task, tasks, progress=progress)
     filled, failed = 0, {}
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
-        for i, (window, (rgba, bad)) in enumerate(zip(windows, results)):
+        for window, (rgba, bad) in zip(windows, results):
             failed.update(bad)
             if rgba is not None:
                 filled += int(np.count_nonzero(rgba[3]))
                 writer.write(window, rgba)
-            if progress and executor is None:
-                progress(i + 1, len(windows))
     unusable = {**failed, **{name: "sees none of the terrain" for name in unseen}}
     return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
             "decode_reduction": job.reduction, "pad_px": job.pad,

@@ -35,10 +35,6 @@ from aeromap.terrain import Terrain, fit_dtm
 
 log = logging.getLogger(__name__)
 
-
-def _ignore(done: int, total: int) -> None:
-    """A progress callback that shows nothing."""
-
 Progress = Callable[[str, int, int], None]
 
 
@@ -115,7 +111,7 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
 
 def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Executor,
                 progress: Progress | None) -> dict:
-    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: _ignore)
+    tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
 
     with project.stage("photos") as info:
         found = scan(photos_dir, require_gps=True, progress=tick("photos"))
@@ -139,7 +135,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     points, rms = None, None
     if config.mode is Mode.FULL and config.cameras is None:
         priors = {p.name: Prior.of(p, config.sfm) for p in found.photos}
-        frames, points, adjusted = _adjust(project, frames, priors, config, executor, epsg, takeoff, tick)
+        frames, points, adjusted = _adjust(project, frames, priors, config, executor, epsg, takeoff, progress)
         rejected += [Rejected(r["image"], r["reason"]) for r in adjusted["rejected"]]
         rms = adjusted["reprojection_rms_px"]
 
@@ -174,7 +170,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
 
 
 def _adjust(project: Project, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
-            executor: Executor, epsg: str, takeoff: float | None, tick) -> tuple[list[Frame], np.ndarray, dict]:
+            executor: Executor, epsg: str, takeoff: float | None, progress: Progress | None) -> tuple[list[Frame], np.ndarray, dict]:
     """The ``sfm`` stage: adjusted frames, sparse points (3, N) and the stage's report."""
     if project.finished("sfm"):
         _, known = load_cameras(project.cameras)
@@ -182,7 +178,7 @@ def _adjust(project: Project, frames: list[Frame], priors: dict[str, Prior], con
         return frames, np.load(project.points), project.stages["sfm"]
     with project.stage("sfm") as info:
         rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
-                          progress=lambda stage, i, n: tick(stage)(i, n))
+                          progress=progress)
         save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in rec.frames])
         with atomic_path(project.points) as tmp, open(tmp, "wb") as fh:
             np.save(fh, rec.xyz)

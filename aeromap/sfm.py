@@ -28,6 +28,7 @@ import pycolmap
 
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import ReconstructionError
+from aeromap.execute import SerialExecutor
 from aeromap.ortho import Frame, footprint
 
 log = logging.getLogger(__name__)
@@ -89,11 +90,10 @@ class Features:
 @dataclass
 class Reconstruction:
     """The adjusted result: frames (adjusted poses and cameras), sparse points ``xyz`` (3, N) in
-    the site CRS, their reprojection errors (N,) in pixels, and the report."""
+    the site CRS, and the report."""
 
     frames: list[Frame]
     xyz: np.ndarray
-    errors: np.ndarray
     report: dict
 
 
@@ -250,12 +250,12 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
     adjustment = adjust(rec, gps, config)
     by_name = {f.name: f for f in frames}
     adjusted = to_frames(rec, by_name, origin)
-    xyz, errors = sparse_points(rec, origin)
+    xyz = sparse_points(rec, origin)
     adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
     report = {"pairs": len(pairs), "registered": len(adjusted), "points": int(xyz.shape[1]),
               **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": round(turned, 4),
               "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()})}
-    return Reconstruction(adjusted, xyz, errors, report)
+    return Reconstruction(adjusted, xyz, report)
 
 
 def _prepare(db: Database, frames: list[Frame], origin: np.ndarray, priors: dict[str, Prior]) -> dict[str, int]:
@@ -274,9 +274,8 @@ def _extract(db: Database, frames: list[Frame], ids: dict[str, int], config: Sfm
     todo = [f for f in frames if not db.db.exists_keypoints(ids[f.name])]
     args = [(f.path, feature_reduction(f.camera.width, config.feature_width), config.max_features,
              config.contrast) for f in todo]
-    results = executor.map(_extract_task, args) if executor is not None else map(_extract_task, args)
     done = len(frames) - len(todo)
-    for frame, features in zip(todo, results):
+    for frame, features in zip(todo, (executor or SerialExecutor()).map(_extract_task, args)):
         db.add_features(ids[frame.name], features)
         done += 1
         progress(done, len(frames))
@@ -509,11 +508,9 @@ def _residuals(rec: pycolmap.Reconstruction) -> np.ndarray:
     return np.concatenate(errors) if errors else np.zeros(0)
 
 
-def sparse_points(rec: pycolmap.Reconstruction, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The points: ``xyz`` (3, N) in the site CRS and their mean reprojection errors (N,)."""
-    points = list(rec.points3D.values())
-    xyz = np.array([p.xyz for p in points]).T.reshape(3, -1) + origin[:, None]
-    return xyz, np.array([p.error for p in points])
+def sparse_points(rec: pycolmap.Reconstruction, origin: np.ndarray) -> np.ndarray:
+    """The points ``xyz`` (3, N) in the site CRS."""
+    return np.array([p.xyz for p in rec.points3D.values()]).T.reshape(3, -1) + origin[:, None]
 
 
 def gps_residuals(adjusted: list[Frame], tagged: dict[str, Frame]) -> dict:

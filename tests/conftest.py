@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -31,3 +34,15 @@ def small_survey(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("survey")
     simulate(out, SMALL_SURVEY)
     return out
+
+
+def map_command(images: Path, out: Path, resolution: float, *options: str) -> list[str]:
+    """``aeromap map`` as a command line for a fresh process (its peak memory is its own)."""
+    return [sys.executable, "-c", "from aeromap.cli import main; main()", "map", str(images), "-o", str(out),
+            "--resolution", str(resolution), "--quiet", *options]
+
+
+def map_in_process(images: Path, out: Path, resolution: float, *options: str) -> dict:
+    """Run :func:`map_command` to the end; the stage reports of its ``report.json``."""
+    subprocess.run(map_command(images, out, resolution, *options), check=True, capture_output=True)
+    return json.loads((out / "report.json").read_text())["stages"]

@@ -3,7 +3,6 @@ against NodeODM; resume after a kill; Dask gives the local pool's result; bounde
 
 import json
 import subprocess
-import sys
 import time
 
 import numpy as np
@@ -18,7 +17,7 @@ from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import bare_ground, measure_offsets
 from aeromap.simulate import SurveySpec, simulate
-from tests.conftest import shared
+from tests.conftest import map_command, map_in_process, shared
 
 #: ≈ 60 photos, GPS noise 1.5 m, angle noise 1.5° (the simulator's defaults).
 SURVEY = SurveySpec(seed=3, lines=4, photos_per_line=15, image_width=800, image_height=600, altitude=50.0)
@@ -126,8 +125,7 @@ def small_full(small_survey, tmp_path_factory):
 def test_a_killed_run_resumes_to_the_same_result(small_survey, small_full, tmp_path):
     clean, _ = small_full
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
-                             str(small_survey / "images"), "-o", str(out), "--resolution", "0.1", "--quiet"],
+    proc = subprocess.Popen(map_command(small_survey / "images", out, 0.1),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 600
     while not (out / "stages" / "sfm.json").exists() and proc.poll() is None and time.time() < deadline:
@@ -169,11 +167,7 @@ def test_memory_does_not_grow_with_the_blended_mosaic(small_survey, tmp_path):
     """4× the output pixels; peak memory (with the worker processes) within 1.5×."""
     peaks, pixels = {}, {}
     for res in (0.02, 0.01):
-        out = tmp_path / str(res)
-        subprocess.run([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
-                        str(small_survey / "images"), "-o", str(out), "--resolution", str(res), "--quiet"],
-                       check=True, capture_output=True)
-        stages = json.loads((out / "report.json").read_text())["stages"]
+        stages = map_in_process(small_survey / "images", tmp_path / str(res), res)
         peaks[res] = stages["ortho"]["peak_mb"]
         pixels[res] = stages["ortho"]["pixels"]
     print(f"pixels ×{pixels[0.01] / pixels[0.02]:.1f}: ortho peak {peaks[0.02]:.0f} → {peaks[0.01]:.0f} MB")

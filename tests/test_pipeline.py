@@ -14,7 +14,7 @@ from aeromap.photos import scan
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import ground_displacement, measure_offsets
-from tests.conftest import SMALL_SURVEY, shared
+from tests.conftest import SMALL_SURVEY, map_in_process, shared
 
 
 @pytest.fixture(scope="module")
@@ -159,16 +159,9 @@ def test_brighton_quick_map_overlaps_nodeodm(tmp_path):
 @pytest.mark.slow
 def test_memory_does_not_grow_with_the_mosaic(small_survey, tmp_path):
     """16× the output pixels, the same peak memory (each run in a fresh process)."""
-    import subprocess
-    import sys
-
     reports = {}
     for res in (0.04, 0.01):
-        out = tmp_path / str(res)
-        subprocess.run([sys.executable, "-c", "from aeromap.cli import main; main()", "map",
-                        str(small_survey / "images"), "-o", str(out), "--resolution", str(res), "--quiet", "--mode", "quick"],
-                       check=True, capture_output=True)
-        reports[res] = json.loads((out / "report.json").read_text())["stages"]["ortho"]
+        reports[res] = map_in_process(small_survey / "images", tmp_path / str(res), res, "--mode", "quick")["ortho"]
     raw_growth_mb = (reports[0.01]["pixels"] - reports[0.04]["pixels"]) * 4 / 1e6
     growth_mb = reports[0.01]["peak_mb"] - reports[0.04]["peak_mb"]
     print(f"mosaic {raw_growth_mb:.0f} MB larger, peak memory {growth_mb:+.0f} MB")
