@@ -329,6 +329,45 @@ def coverage(folder: Path, out, area, ground_height) -> None:
 
 
 @main.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="JSON Lines: one object per frame, then one per period.")
+@click.option("--mode", type=click.Choice(["auto", "static", "moving"]), default="auto", show_default=True,
+              help="static: integrate frames and keep the display's place; moving: read every frame on its own.")
+@click.option("--polarity", type=click.Choice(["auto", "dark", "bright"]), default="auto", show_default=True,
+              help="dark: LCD (dark segments on light); bright: LED.")
+@click.option("--color", default="auto", show_default=True,
+              help="LED colour (red, orange, yellow, green, cyan, blue, magenta), any (brightest channel) or auto (any for --polarity bright, else grey levels).")
+@friendly_errors
+def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, color: str) -> None:
+    """Read seven-segment displays in images, folders of frames or videos.
+
+    Prints each frame's reading and confidence, then, for a video or a folder of frames, the
+    voted reading of each period in which it stays the same.
+
+    \b
+    Example:  aeromap digits flight.mp4 --json > readings.jsonl
+    """
+    from aeromap.digit_sequence import VIDEO_SUFFIXES, frames_of, read_frames, vote
+
+    readings = []
+    for r in read_frames(frames_of(inputs), mode, polarity, color):
+        readings.append(r)
+        if as_json:
+            quad = None if r.quad is None else [[round(float(x), 1), round(float(y), 1)] for x, y in r.quad]
+            click.echo(json.dumps({"type": "frame", "frame": r.index, "source": r.source, "text": r.text,
+                                   "confidence": round(r.confidence, 3), "quad": quad}))
+        else:
+            click.echo(f"{r.source}\t{r.text or '-'}\t{r.confidence:.2f}")
+    sequence = len(inputs) == 1 and (inputs[0].is_dir() or inputs[0].suffix.lower() in VIDEO_SUFFIXES)
+    for k, p in enumerate(vote(readings) if sequence else []):
+        if as_json:
+            click.echo(json.dumps({"type": "period", "period": k, "first_frame": p.first, "last_frame": p.last,
+                                   "text": p.text, "frames": p.frames, "agreement": round(p.agreement, 3)}))
+        else:
+            click.echo(f"frames {p.first}-{p.last}\t{p.text or '-'}\t(agreement {p.agreement:.0%})")
+
+
+@main.command()
 @click.argument("out", type=click.Path(path_type=Path), default="aeromap-demo")
 @click.option("--seed", default=0, show_default=True)
 @friendly_errors

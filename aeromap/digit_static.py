@@ -1,0 +1,151 @@
+"""The landed method: a display seen by a still camera, rectified once and then read by templates.
+
+The frames of a still camera are integrated (the brightest value per pixel, ink made bright)
+until every segment has been lit at least once, so that the integral shows a full '8' in every
+digit position. Then the row of 8s is read once for its layout, its four corners are taken from
+the outline of its ink (convex hull reduced to a quadrilateral), and a homography maps the row to
+a fixed-size upright image: ``CELL_HEIGHT`` pixels high, with the digit cells where the reading
+put them. From then on each frame is warped by that homography and every segment is sampled
+where it lies; a segment is lit when it is brighter than halfway between its level in the
+integral (lit) and the ground's. The lit segments are compared with the ten digit templates.
+
+Frames: *image* pixels (x right, y down) of the camera frame; *canonical* pixels of the
+rectified row, (0, 0) at its top-left corner, the row's height ``CELL_HEIGHT``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from aeromap.digits import GLYPHS, Reading, _SAMPLES
+
+#: Height of the rectified row in canonical pixels.
+CELL_HEIGHT = 64
+
+_CODES = np.array(list(GLYPHS), np.int64)
+_CHARS = list(GLYPHS.values())
+_BITS = ((_CODES[:, None] >> np.arange(7)) & 1).astype(bool)     # (glyphs, 7)
+
+
+@dataclass(frozen=True)
+class PanelModel:
+    """A display rectified: the image → canonical homography and where each cell and decimal
+    point lies (canonical pixels), with the lit level of each segment and the ground's level."""
+
+    homography: np.ndarray          # (3, 3), image pixels → canonical pixels
+    size: tuple[int, int]           # canonical width, height
+    cells: list[tuple[int, int]]    # x0, x1 of each digit cell
+    points: list[bool]              # whether a decimal point position follows each cell
+    lit_levels: np.ndarray          # (cells, 8): 7 segments and the point, lit
+    ground: float                   # level of the unlit ground between segments
+
+
+def _quad_of(ink: np.ndarray) -> np.ndarray | None:
+    """(4, 2) corners TL, TR, BR, BL of the convex outline of ``ink`` ((H, W) bool)."""
+    points = cv2.findNonZero(ink.astype(np.uint8))
+    if points is None or len(points) < 20:
+        return None
+    hull = cv2.convexHull(points)
+    perimeter = cv2.arcLength(hull, True)
+    quad = None
+    for eps in np.linspace(0.01, 0.1, 19):
+        approx = cv2.approxPolyDP(hull, eps * perimeter, True)
+        if len(approx) == 4:
+            quad = approx.reshape(4, 2).astype(np.float64)
+            break
+    if quad is None:
+        quad = cv2.boxPoints(cv2.minAreaRect(hull)).astype(np.float64)
+    s, d = quad.sum(axis=1), quad[:, 0] - quad[:, 1]
+    return np.array([quad[np.argmin(s)], quad[np.argmax(d)], quad[np.argmax(s)], quad[np.argmin(d)]])
+
+
+def fit_panel(integral: np.ndarray, reading: Reading) -> PanelModel | None:
+    """The rectified layout of a display from the integral of a still camera's frames
+    ((H, W) uint8, ink bright) and its reading, which must show '8' in every digit cell.
+
+    None when the reading is not a row of 8s or the outline is not a plausible quadrilateral.
+    """
+    digits = [d for d in reading.digits if d.char != " "]
+    if not digits or any(d.char != "8" for d in digits) or reading.quad is None:
+        return None
+    region = np.zeros(integral.shape, np.uint8)
+    centre = reading.quad.mean(axis=0)
+    cv2.fillConvexPoly(region, np.round(centre + 1.06 * (reading.quad - centre)).astype(np.int32), 1)
+    inside = integral[region.astype(bool)]
+    level, _ = cv2.threshold(inside.reshape(1, -1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    ink = (integral > level) & region.astype(bool)
+    quad = _quad_of(ink)
+    if quad is None:
+        return None
+    x0 = min(d.box[0] for d in digits)
+    x1 = max(d.box[2] for d in digits)
+    height = digits[0].box[3] - digits[0].box[1]
+    width = int(round(CELL_HEIGHT * (x1 - x0) / height))
+    target = np.float32([[0, 0], [width, 0], [width, CELL_HEIGHT], [0, CELL_HEIGHT]])
+    homography = cv2.getPerspectiveTransform(quad.astype(np.float32), target)
+    cells = [(int(round((d.box[0] - x0) / (x1 - x0) * width)), int(round((d.box[2] - x0) / (x1 - x0) * width)))
+             for d in digits]
+    pad = int(0.5 * CELL_HEIGHT)
+    model = PanelModel(homography, (width + pad, CELL_HEIGHT), cells, [d.point for d in digits],
+                       np.zeros((len(cells), 8)), 0.0)
+    warped = warp(model, integral)
+    lit = np.array([_levels(warped, c) for c in cells])
+    counters = [_box_mean(warped, c, box) for c in cells for box in _SAMPLES[7:]]
+    return PanelModel(homography, model.size, cells, model.points, lit, float(np.median(counters)))
+
+
+def warp(model: PanelModel, image: np.ndarray) -> np.ndarray:
+    """(CELL_HEIGHT, width) float32: ``image`` ((H, W), ink bright) rectified to the canonical row."""
+    return cv2.warpPerspective(image, model.homography, model.size, flags=cv2.INTER_LINEAR).astype(np.float32)
+
+
+def _box_mean(warped: np.ndarray, cell: tuple[int, int], box: np.ndarray) -> float:
+    """Mean of ``warped`` over a sampling box (u0, u1, v0, v1 in the cell) of ``cell``."""
+    u0, u1, v0, v1 = box
+    x0, x1 = cell
+    w = x1 - x0
+    xa, xb = int(x0 + u0 * w), max(int(x0 + u1 * w), int(x0 + u0 * w) + 1)
+    ya, yb = int(v0 * CELL_HEIGHT), max(int(v1 * CELL_HEIGHT), int(v0 * CELL_HEIGHT) + 1)
+    patch = warped[ya:yb, max(xa, 0):min(xb, warped.shape[1])]
+    return float(patch.mean()) if patch.size else 0.0
+
+
+#: The decimal point's sampling box, relative to its cell (u beyond 1: in the gap to the next).
+_POINT = np.array([1.02, 1.3, 0.84, 1.0])
+
+
+def _levels(warped: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
+    """(8,) mean levels of the 7 segments and the decimal point of one cell."""
+    return np.array([_box_mean(warped, cell, b) for b in _SAMPLES[:7]] + [_box_mean(warped, cell, _POINT)])
+
+
+def read_panel(model: PanelModel, image: np.ndarray) -> tuple[str, float]:
+    """The reading of one frame ((H, W) uint8, ink bright) through ``model``, and a confidence.
+
+    Each segment is lit when above halfway between its lit level and the ground; the lit
+    segments are matched to the nearest template (one segment off is tolerated at half the
+    confidence; more give '?'; no segment lit is a blank).
+    """
+    warped = warp(model, image)
+    text, confidence = "", 1.0
+    for cell, has_point, lit_level in zip(model.cells, model.points, model.lit_levels):
+        levels = _levels(warped, cell)
+        half = (lit_level - model.ground) / 2.0
+        margin = (levels - model.ground - half) / np.maximum(half, 1e-6)   # > 0: lit
+        lit = margin[:7] > 0
+        if not lit.any():
+            text += " "
+            confidence = min(confidence, float(np.clip(-margin[:7].max(), 0, 1)))
+            continue
+        errors = (_BITS != lit).sum(axis=1)
+        best = int(np.argmin(errors))
+        ties = [i for i in np.flatnonzero(errors == errors[best]) if _CHARS[i] != _CHARS[best]]
+        if errors[best] > 1 or ties:
+            return text + "?", 0.0
+        text += _CHARS[best] + ("." if has_point and margin[7] > 0 else "")
+        conf = float(np.clip(np.abs(margin[:7]).min(), 0, 1)) * (0.5 if errors[best] else 1.0)
+        confidence = min(confidence, conf)
+    return text.strip(), confidence
