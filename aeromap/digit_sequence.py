@@ -1,16 +1,17 @@
 """Reading a seven-segment display across the frames of a sequence, and voting over periods.
 
-A drone watching a panel sees the same reading for many frames, then a new one. Two modes:
+A drone watching a panel sees the same reading for many frames, then a new one. The panel's
+face is found in each frame (:mod:`aeromap.digit_face`) and the frame rectified into the face's
+own frame, where the digits stay put: landed (``static``, the first corners kept) or hovering
+(``moving``, the corners followed frame by frame through drift and rolling-shutter wobble). There
+the last frames are integrated (the brightest value per pixel, ink made bright), so that segments
+dark in one frame (LED multiplexing, flicker) are lit; once the integral of all frames shows an
+'8' in every digit cell, the layout is learnt once and each frame is read by templates
+(:mod:`aeromap.digit_static`); until then the integrated frames are read on their own
+(:func:`aeromap.digits.read_image`).
 
-* ``static`` (camera landed or on a tripod): frames are integrated over a short window (the
-  brightest value per pixel for an LED panel, the darkest for an LCD), so that segments dark in
-  one frame (LED multiplexing, flicker) are lit in the integral; once the display is found, only
-  the window around it is read in the following frames.
-* ``moving`` (hovering, rolling shutter): every frame is read on its own, around where the
-  display was last seen, and the vote over neighbouring frames removes the misreadings.
-
-Either way, the per-frame readings are smoothed by a sliding majority vote and cut into
-*periods*: runs of frames showing one reading. Frame indices count from 0 in input order.
+The per-frame readings are then smoothed by a sliding majority vote and cut into *periods*: runs
+of frames showing one reading. Frame indices count from 0 in input order.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from aeromap.digit_face import face_homography, face_size, find_faces, rectify
 from aeromap.digit_static import PanelModel, fit_panel, read_panel
-from aeromap.digits import NO_READING, Reading, read_image
+from aeromap.digits import read_image
 from aeromap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -125,39 +127,19 @@ def color_likeness(frame: np.ndarray, color: str) -> np.ndarray:
     return (value * weight).astype(np.uint8)
 
 
-def display_windows(image: np.ndarray, count: int = 3) -> list[tuple[int, int, int, int]]:
-    """Where in a frame ((H, W) uint8, ink bright) displays may be: (x0, y0, x1, y1) windows
-    around the ``count`` strongest clusters of thin bright strokes, strongest first.
-
-    Strokes: a top-hat at a tenth of the frame's smaller side, above Otsu's level and 40 % of
-    the strongest response; clusters: closed at a 25th of that side. Windows reach half a
-    cluster's height beyond it on each side.
-    """
-    h, w = image.shape
-    k = max(9, min(h, w) // 10) | 1
-    response = cv2.morphologyEx(image, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-    otsu, _ = cv2.threshold(response, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-    strokes = (response > max(otsu, 0.4 * float(np.percentile(response, 99.9)))).astype(np.uint8)
-    c = max(3, min(h, w) // 25)
-    clusters = cv2.morphologyEx(strokes, cv2.MORPH_CLOSE, np.ones((c, c), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(clusters, connectivity=8)
-    strength = np.bincount(labels.ravel(), weights=(response * strokes).ravel(), minlength=n)
-    windows = []
-    for i in np.argsort(-strength[1:])[:count] + 1:
-        x, y, bw, bh, area = stats[i]
-        if area < 0.0005 * h * w:
-            continue
-        m = 0.5 * bh
-        windows.append((int(max(x - m, 0)), int(max(y - m, 0)), int(min(x + bw + m, w)), int(min(y + bh + m, h))))
-    return windows
-
-
 class SequenceReader:
-    """Reads frame after frame, keeping what the previous frames taught (mode, place, layout).
+    """Reads frame after frame, keeping what the previous frames taught: where the display's
+    face is, and once the frames integrated in the face's frame show every segment, its layout.
 
-    ``mode``: "static" (the landed method, :mod:`aeromap.digit_static`, once the integral of the
-    frames shows every segment), "moving" (every frame read on its own) or "auto" (static until
-    the display is seen to move by more than 2 % of the frame); ``polarity`` as in
+    With a face found (:mod:`aeromap.digit_face`), each frame is rectified into the face frame,
+    where the display stays put whether the camera is still or hovering; the last frames are
+    integrated there (segments dark in one frame are lit in another) and read
+    (:func:`aeromap.digits.read_image`) until the integral of all frames shows an '8' in every
+    cell; from then on each frame is read through that layout by templates
+    (:mod:`aeromap.digit_static`). ``mode`` "static" (landed) keeps the face's first corners;
+    "moving" (hovering) follows them frame by frame; "auto" keeps them until the face moves by
+    more than 2 % of the frame. Without a face (a crop of a display, no panel around it),
+    frames are read whole. ``polarity`` as in
     :func:`aeromap.digits.read_image`; ``color``: an LED colour of :data:`HUES`, "any" or
     "auto": LED segments (bright polarity) are read from their brightest channel
     (:func:`color_likeness`), LCD segments from the grey levels.
@@ -175,10 +157,15 @@ class SequenceReader:
         self._reset(())
 
     def _reset(self, shape: tuple[int, ...]) -> None:
-        """Forget the display's place and layout (a new camera, or the camera moved)."""
+        """Forget the display (a new camera, or the display lost)."""
         self._shape = shape
+        self._face: np.ndarray | None = None
+        self._face_size: tuple[int, int] | None = None
+        self._lost = 0
+        self._forget_layout()
+
+    def _forget_layout(self) -> None:
         self._recent.clear()
-        self._quad: np.ndarray | None = None
         self._integral: np.ndarray | None = None
         self._model: PanelModel | None = None
         self._misses = 0
@@ -188,10 +175,13 @@ class SequenceReader:
         image = self._ink_image(frame)
         if image.shape != self._shape:
             self._reset(image.shape)
-        if self._moving:
-            text, confidence, quad = self._read_frame(image)
-        else:
-            text, confidence, quad = self._read_still(image)
+        text, confidence, quad = "", 0.0, None
+        if self.polarity != "auto":
+            text, confidence, quad = self._read_face(image)
+        if not text:
+            reading = read_image(image, self._reader_polarity)
+            if reading.valid:
+                text, confidence, quad = reading.text, reading.confidence, reading.quad
         out = FrameReading(self._index, source, text, confidence, quad)
         self._index += 1
         return out
@@ -208,72 +198,70 @@ class SequenceReader:
     def _reader_polarity(self) -> str:
         return "auto" if self.polarity == "auto" else "bright"
 
-    def _read_frame(self, image: np.ndarray) -> tuple[str, float, np.ndarray | None]:
-        """One frame on its own, around where the display was last seen."""
-        reading = self._read_near(image, self._quad)
-        if (not reading.valid or reading.confidence < 0.5) and self._quad is not None:
-            reading = max([reading, self._read_near(image, None)], key=lambda r: (r.valid, r.confidence))
-        if not reading.valid:
-            return "", 0.0, None
-        self._learn(reading)
-        return reading.text, reading.confidence, reading.quad
-
-    def _read_still(self, image: np.ndarray) -> tuple[str, float, np.ndarray | None]:
-        """A still camera's frame: integrated over the last frames (segments dark in one frame
-        are lit in another); through the rectified layout once the integral yields it."""
-        self._recent.append(image)
-        recent = np.max(np.stack(self._recent), axis=0)
-        self._integral = image.copy() if self._integral is None else np.maximum(self._integral, image)
-        if self._model is None:
-            text, confidence, quad = self._read_frame(recent)
-            if self.polarity != "auto" and self._index % 5 == 0 and not self._moving:
-                self._fit_model()
-            return text, confidence, quad
-        text, confidence = read_panel(self._model, recent)
-        if text and "?" not in text:
-            self._misses = 0
-            return text, confidence, self._quad
-        self._misses += 1
-        if self._misses > 10:             # the layout no longer fits: the camera moved
-            self._reset(self._shape)
-        return self._read_frame(recent)
-
-    def _fit_model(self) -> None:
-        reading = self._read_near(self._integral, self._quad)
-        if reading.quad is not None:
-            self._model = fit_panel(self._integral, reading)
-
-    def _read_near(self, image: np.ndarray, quad: np.ndarray | None) -> Reading:
-        """Read a window around ``quad`` (twice its size), or, without one, the windows where
-        displays may be (:func:`display_windows`; the whole frame when the ink's polarity is
-        not known)."""
+    def _read_face(self, image: np.ndarray) -> tuple[str, float, np.ndarray | None]:
+        """Find the face (near where it was), rectify the frame, integrate the last frames there
+        and read them: through the layout learnt from the integral of all frames once there is
+        one, else on their own."""
+        quad = self._track(image)
         if quad is None:
-            if self.polarity == "auto":
-                return read_image(image, "auto")
-            readings = [self._read_window(image, win) for win in display_windows(image)]
-            return max(readings, key=lambda r: (r.valid, r.confidence), default=NO_READING)
-        x0, y0 = quad.min(axis=0)
-        x1, y1 = quad.max(axis=0)
-        mx, my = (x1 - x0) * 0.5 + 8, (y1 - y0) * 0.75 + 8
-        return self._read_window(image, (x0 - mx, y0 - my, x1 + mx, y1 + my))
+            return "", 0.0, None
+        face = rectify(image, face_homography(quad, self._face_size), self._face_size)
+        self._recent.append(face)
+        recent = np.max(np.stack(self._recent), axis=0)
+        self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
+        if self._model is not None:
+            text, confidence = read_panel(self._model, recent)
+            if text and "?" not in text:
+                self._misses = 0
+                return text, confidence, quad
+            self._misses += 1
+            if self._misses > 10:          # the layout no longer fits
+                self._forget_layout()
+        elif self._index % 5 == 0:
+            self._fit_layout(recent)
+        reading = read_image(recent, "bright")
+        return (reading.text, reading.confidence, quad) if reading.valid else ("", 0.0, quad)
 
-    def _read_window(self, image: np.ndarray, window) -> Reading:
-        """Read the part (x0, y0, x1, y1) of ``image``; the quad in the frame's pixels."""
-        h, w = image.shape
-        xa, ya = int(max(window[0], 0)), int(max(window[1], 0))
-        xb, yb = int(min(window[2], w)), int(min(window[3], h))
-        if xb - xa < 16 or yb - ya < 16:
-            return NO_READING
-        r = read_image(image[ya:yb, xa:xb], self._reader_polarity)
-        return r if r.quad is None else Reading(r.text, r.confidence, r.digits, r.quad + (xa, ya))
+    def _track(self, image: np.ndarray) -> np.ndarray | None:
+        """The face's corners in this frame: near the last ones, else anew among the candidates
+        (the first whose rectified frame reads as digits)."""
+        if self._face is not None:
+            near = find_faces(image, self._face)
+            if near:
+                self._lost = 0
+                return self._follow(min(near, key=lambda q: np.abs(q - self._face).max()))
+            self._lost += 1
+            if self._lost <= (30 if not self._moving else 2):
+                return self._face         # not seen this time (glare, a cable): still there
+            self._reset(self._shape)
+        for quad in find_faces(image):
+            size = face_size(quad)
+            if read_image(rectify(image, face_homography(quad, size), size), "bright").valid:
+                self._face, self._face_size = quad, size
+                return quad
+        return None
 
-    def _learn(self, reading: Reading) -> None:
-        """Keep the display's place; in auto mode, switch to moving when it moves."""
-        if self.mode == "auto" and self._quad is not None and reading.quad is not None:
-            shift = np.abs(reading.quad.mean(axis=0) - self._quad.mean(axis=0)).max()
-            if shift > 0.02 * max(self._shape):
-                self._moving = True
-        self._quad = reading.quad
+    def _follow(self, quad: np.ndarray) -> np.ndarray:
+        """The face's corners to use given those found: a still camera keeps its first corners
+        (in auto mode, until the face moves by more than 2 % of the frame: then the moving
+        method takes over); a moving one takes the new ones."""
+        if not self._moving:
+            if self.mode == "static" or np.abs(quad - self._face).max() <= 0.02 * max(self._shape):
+                return self._face
+            self._moving = True
+        self._face = quad
+        return quad
+
+    def _fit_layout(self, recent: np.ndarray) -> None:
+        """Learn the layout from the integral once it shows an '8' in every digit cell; kept
+        only if it reads the last frames as the reader does."""
+        reading = read_image(self._integral, "bright")
+        model = fit_panel(self._integral, reading) if reading.valid else None
+        if model is None:
+            return
+        now = read_image(recent, "bright")
+        if not now.valid or read_panel(model, recent)[0] == now.text:
+            self._model = model
 
 
 def read_frames(frames: Iterable[tuple[str, np.ndarray]], mode: str = "auto",

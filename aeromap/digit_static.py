@@ -43,23 +43,43 @@ class PanelModel:
     ground: float                   # level of the unlit ground between segments
 
 
+def _line(points: np.ndarray) -> np.ndarray:
+    """(a, b, c) of the line a·x + b·y = c fitted to (N, 2) points with a robust (Huber) loss."""
+    vx, vy, x0, y0 = cv2.fitLine(points.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+    return np.array([vy, -vx, vy * x0 - vx * y0])
+
+
+def _meet(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Where two lines (a, b, c) cross."""
+    return np.linalg.solve(np.array([p[:2], q[:2]]), np.array([p[2], q[2]]))
+
+
 def _quad_of(ink: np.ndarray) -> np.ndarray | None:
-    """(4, 2) corners TL, TR, BR, BL of the convex outline of ``ink`` ((H, W) bool)."""
-    points = cv2.findNonZero(ink.astype(np.uint8))
-    if points is None or len(points) < 20:
+    """(4, 2) corners TL, TR, BR, BL of a row of 8s from its outer edges ((H, W) bool ink).
+
+    Four lines are fitted robustly: to the leftmost and rightmost ink of each row (the outer
+    edges of segments f, e and b, c; rounded ends left out) and to the topmost and bottommost
+    ink of each column along segments a and d. Their crossings are the corners, slant and
+    perspective included.
+    """
+    ys, xs = np.nonzero(ink)
+    if len(xs) < 50:
         return None
-    hull = cv2.convexHull(points)
-    perimeter = cv2.arcLength(hull, True)
-    quad = None
-    for eps in np.linspace(0.01, 0.1, 19):
-        approx = cv2.approxPolyDP(hull, eps * perimeter, True)
-        if len(approx) == 4:
-            quad = approx.reshape(4, 2).astype(np.float64)
-            break
-    if quad is None:
-        quad = cv2.boxPoints(cv2.minAreaRect(hull)).astype(np.float64)
-    s, d = quad.sum(axis=1), quad[:, 0] - quad[:, 1]
-    return np.array([quad[np.argmin(s)], quad[np.argmax(d)], quad[np.argmax(s)], quad[np.argmin(d)]])
+    top, bottom = ys.min(), ys.max()
+    h = bottom - top + 1
+    rows = np.arange(int(top + 0.15 * h), int(bottom - 0.15 * h) + 1)
+    left = np.array([[xs[ys == y].min(), y] for y in rows if np.any(ys == y)])
+    right = np.array([[xs[ys == y].max(), y] for y in rows if np.any(ys == y)])
+    cols = np.unique(xs)
+    tops = np.array([[x, ys[xs == x].min()] for x in cols])
+    bottoms = np.array([[x, ys[xs == x].max()] for x in cols])
+    tops = tops[tops[:, 1] <= top + 0.1 * h]
+    bottoms = bottoms[bottoms[:, 1] >= bottom - 0.1 * h]
+    if min(len(left), len(right), len(tops), len(bottoms)) < 3:
+        return None
+    lines = [_line(v) for v in (tops, right, bottoms, left)]
+    return np.array([_meet(lines[3], lines[0]), _meet(lines[0], lines[1]),
+                     _meet(lines[1], lines[2]), _meet(lines[2], lines[3])])
 
 
 def fit_panel(integral: np.ndarray, reading: Reading) -> PanelModel | None:
@@ -73,10 +93,10 @@ def fit_panel(integral: np.ndarray, reading: Reading) -> PanelModel | None:
         return None
     region = np.zeros(integral.shape, np.uint8)
     centre = reading.quad.mean(axis=0)
-    cv2.fillConvexPoly(region, np.round(centre + 1.06 * (reading.quad - centre)).astype(np.int32), 1)
+    cv2.fillConvexPoly(region, np.round(centre + 1.15 * (reading.quad - centre)).astype(np.int32), 1)
     inside = integral[region.astype(bool)]
     level, _ = cv2.threshold(inside.reshape(1, -1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-    ink = (integral > level) & region.astype(bool)
+    ink = _main_parts((integral > level) & region.astype(bool))
     quad = _quad_of(ink)
     if quad is None:
         return None
@@ -95,6 +115,16 @@ def fit_panel(integral: np.ndarray, reading: Reading) -> PanelModel | None:
     lit = np.array([_levels(warped, c) for c in cells])
     counters = [_box_mean(warped, c, box) for c in cells for box in _SAMPLES[7:]]
     return PanelModel(homography, model.size, cells, model.points, lit, float(np.median(counters)))
+
+
+def _main_parts(ink: np.ndarray) -> np.ndarray:
+    """``ink`` without specks: components under 5 % of the largest one's area are dropped."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(ink.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return ink
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero(areas >= 0.05 * areas.max()) + 1
+    return np.isin(labels, keep)
 
 
 def warp(model: PanelModel, image: np.ndarray) -> np.ndarray:

@@ -75,7 +75,7 @@ class Reading:
 
     @property
     def valid(self) -> bool:
-        return bool(self.text) and "?" not in self.text
+        return any(c.isdigit() for c in self.text) and "?" not in self.text
 
 
 NO_READING = Reading("", 0.0)
@@ -119,13 +119,14 @@ def ink_response(gray: np.ndarray, dark_ink: bool, stroke: float | None = None
 
 
 def _long_runs(ink: np.ndarray) -> np.ndarray:
-    """(H, W) bool: ink in horizontal runs longer than 40 % of the width or vertical runs longer
-    than 92 % of the height: a display's frame and bezel, never a segment of a row of digits.
+    """(H, W) bool: ink in horizontal runs longer than 40 % of the width and than the height, or
+    vertical runs longer than 92 % of the height: a display's frame and bezel, never a segment
+    of a row of digits (a segment is shorter than the digit is tall).
     Found at half resolution (it is only a mask of a few long lines)."""
     h, w = ink.shape
     mask = cv2.resize(ink.astype(np.uint8), ((w + 1) // 2, (h + 1) // 2),
                       interpolation=cv2.INTER_NEAREST)
-    rows = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((1, max(int(0.2 * w), 3)), np.uint8))
+    rows = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((1, max(int(0.2 * w), int(0.5 * h), 3)), np.uint8))
     cols = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((max(int(0.46 * h), 3), 1), np.uint8))
     runs = cv2.dilate(rows | cols, np.ones((3, 3), np.uint8))
     return cv2.resize(runs, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
@@ -235,22 +236,33 @@ def glyph_boxes(parts: list[Box]) -> list[Box]:
     return merged
 
 
-def digit_row(glyphs: list[Box]) -> list[Box]:
-    """The row of digit-shaped glyphs of one height with the most height in it, left to right.
+def _next_in_row(a: Box, b: Box) -> bool:
+    """Whether glyph ``b`` can follow glyph ``a`` (left to right) in a row of digits: they overlap
+    by 75 % of the smaller's height, differ by at most 25 % in height (perspective makes a
+    row's far end smaller), and the gap between them is under twice the height."""
+    overlap = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return (b.x0 >= a.x1 - 0.1 * a.w and b.x0 - a.x1 <= 2.0 * max(a.h, b.h)
+            and overlap >= 0.75 * min(a.h, b.h) and 0.8 <= b.h / a.h <= 1.25)
 
-    Digit-shaped: at least 8 px tall, width 8–95 % of the height. A row: tops and bottoms within
-    20 % of the height of its tallest glyph. Text around a display (labels, units) is smaller.
+
+def digit_row(glyphs: list[Box]) -> list[Box]:
+    """The row of digit-shaped glyphs with the most height in it, left to right.
+
+    Digit-shaped: at least 8 px tall, width 8–95 % of the height. A row grows from each glyph to
+    the nearest one on either side that can neighbour it (:func:`_next_in_row`). Text around a
+    display (labels, units) is smaller.
     """
-    shaped = [g for g in glyphs if g.h >= 8 and 0.08 * g.h <= g.w <= 0.95 * g.h]
+    shaped = sorted((g for g in glyphs if g.h >= 8 and 0.08 * g.h <= g.w <= 0.95 * g.h), key=lambda g: g.x0)
     best: list[Box] = []
-    best_score = 0.0
     for seed in shaped:
-        tol = 0.2 * seed.h
-        row = [g for g in shaped if abs(g.y0 - seed.y0) <= tol and abs(g.y1 - seed.y1) <= tol]
-        score = sum(g.h for g in row)
-        if score > best_score:
-            best, best_score = row, score
-    return sorted(best, key=lambda g: g.x0)
+        row = [seed]
+        while nxt := [g for g in shaped if _next_in_row(row[-1], g)]:
+            row.append(min(nxt, key=lambda g: g.x0))
+        while prev := [g for g in shaped if _next_in_row(g, row[0])]:
+            row.insert(0, max(prev, key=lambda g: g.x1))
+        if sum(g.h for g in row) > sum(g.h for g in best):
+            best = row
+    return best
 
 
 # --------------------------------------------------------------------------- cells
@@ -285,6 +297,8 @@ def cells_of(row: list[Box], inside: np.ndarray) -> list[Cell]:
     bottom = int(np.median([g.y1 for g in row]))
     wide = max(g.w for g in row)
     w = int(np.median([g.w for g in row if g.w > 0.6 * wide]))
+    if wide < 0.35 * (bottom - top):
+        w = int(0.55 * (bottom - top))      # only narrow glyphs ('1's): a digit's usual width
     cells = []
     for g in row:
         x0, x1 = g.x0, g.x1
@@ -347,6 +361,9 @@ def _pitch(steps: np.ndarray) -> float:
 
 #: A segment is lit when this fraction of its sampling box is ink…
 LIT = 0.25
+#: …and more than this fraction of the fullest segment of its cell (a glow or an edge of a lit
+#: segment reaching into a neighbour's box fills much less).
+RELATIVE = 0.4
 #: A lit segment fills about this much of its box or more, an unlit one this little or less.
 FULL, EMPTY = 0.55, 0.05
 #: Two characters with as many mismatching segments are told apart when the levels differ from
@@ -394,6 +411,7 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
     """The character whose segments best match, and a confidence in [0, 1].
 
     ``levels``: (9,) ink fractions of the segments and counters (NaN: unknown, matches anything);
+    a segment is lit above ``LIT`` and ``RELATIVE`` × the fullest segment's fraction;
     ``strength``: the cell's strongest response, ``reference``: the row's typical one. A cell
     below ``BLANK × reference`` is blank (' '), and so is one with fewer than four segments in the
     photo (confidence 0.5: a digit may be hidden there). One mismatching segment is tolerated at a
@@ -409,7 +427,8 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
     known = ~np.isnan(levels)
     if known.sum() < 4:
         return " ", 0.5      # the cell lies mostly outside the photo: what is there is unseen
-    lit = np.where(known, levels > LIT, False)
+    threshold = max(LIT, RELATIVE * np.nanmax(levels))
+    lit = np.where(known, levels > threshold, False)
     errors = ((_BITS != lit) & known).sum(axis=1)
     distance = np.where(known, np.abs(_BITS - np.clip(np.nan_to_num(levels), 0, 1)), 0).sum(axis=1)
     order = np.lexsort((distance, errors))
@@ -421,7 +440,7 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
     if errors[best] > 1 or tied:
         return "?", 0.0
     v = levels[known]
-    margins = np.where(v > LIT, (v - LIT) / (FULL - LIT), (LIT - v) / (LIT - EMPTY))
+    margins = np.where(v > threshold, (v - threshold) / max(FULL - threshold, 0.05), (threshold - v) / (threshold - EMPTY))
     margins = np.concatenate([margins, (LIT - counters) / (LIT - EMPTY)])   # ink in a counter
     return _CHARS[best], float(np.clip(margins.min(), 0, 1)) * (0.5 if errors[best] else 1.0)
 
@@ -495,7 +514,7 @@ def read_strokes(response: np.ndarray, ink: np.ndarray) -> Reading:
     points = _points(dots, boxes, ink_s.astype(bool), inside)
     digits = [Digit(ch, v[:7], v[:7] > LIT, (c.x0, c.y0, c.x1, c.y1), pt)
               for (ch, _), v, c, pt in zip(decoded, levels, boxes, points)]
-    text = "".join(d.char + ("." if d.point else "") for d in digits).strip()
+    text = "".join(d.char + ("." if d.point and d.char.isdigit() else "") for d in digits).strip()
     confidence = float(min(c for ch, c in decoded))
     return Reading(text, confidence, digits, _row_quad(boxes, s, pad, ink.shape[0]))
 
@@ -510,7 +529,7 @@ def _decode_cells(response: np.ndarray, inside: np.ndarray, cells: list[Cell]
     """
     sampled = [segment_levels(response, inside, c) for c in cells]
     levels = [v for v, _ in sampled]
-    reference = float(np.median([st for (_, st), c in zip(sampled, cells) if not c.inferred]))
+    reference = float(np.percentile([st for (_, st), c in zip(sampled, cells) if not c.inferred], 75))
     decoded = [decode(v, st, reference) for v, st in sampled]
     for i, c in enumerate(cells):
         if c.other is not None:
@@ -647,4 +666,4 @@ def _score(r: Reading) -> float:
         return -np.inf
     good = sum(d.char.isdigit() for d in r.digits)
     bad = r.text.count("?") + r.text.count(" ") + r.text.count("-")
-    return good - 2 * bad + 2 * r.confidence
+    return good - 1.0 * bad + 2 * r.confidence
