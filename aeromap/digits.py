@@ -378,11 +378,12 @@ def segment_levels(response: np.ndarray, inside: np.ndarray, cell: Cell) -> tupl
     counters, which hold no segment), and the cell's strongest response (its 95th percentile).
 
     Ink is split from ground by Otsu on the cell's own response, so a digit fainter than its
-    neighbours or under glare is read on its own terms. Where a box is mostly outside the photo
+    neighbours or under glare is read on its own terms. In an inferred cell, a horizontal segment
+    whose ink runs on beside the cell is glare, not a segment. Where a box is mostly outside the photo
     (``inside``, as in :func:`cells_of`): NaN (unknown) in a cut cell, 0 (unlit) in a whole one.
     """
     levels = np.full(len(_SAMPLES), np.nan if cell.cut else 0.0)
-    cell = cell.box
+    inferred, cell = cell.inferred, cell.box
     top, bottom = max(cell.y0, 0), min(cell.y1, response.shape[0])
     left, right = max(cell.x0, 0), min(cell.x1, response.shape[1])
     seen_here = inside[top:bottom, left:right]
@@ -400,7 +401,23 @@ def segment_levels(response: np.ndarray, inside: np.ndarray, cell: Cell) -> tupl
         seen = seen_here[ya:yb, xa:xb].sum() if xb > xa and yb > ya else 0
         if seen >= 0.5 * (x1 - x0) * (y1 - y0):
             levels[i] = ink[ya:yb, xa:xb].sum() / seen
+    for i in (0, 3, 6) if inferred else ():     # a, d, g where no glyph vouches for a digit
+        if _runs_out(response > level, cell, _SAMPLES[i][2:]):
+            levels[i] = 0.0
     return levels, float(np.percentile(patch[seen_here], 95))
+
+
+def _runs_out(ink: np.ndarray, cell: Box, rows: np.ndarray) -> bool:
+    """Whether ink at a horizontal segment's rows (v0, v1 of the cell) runs on through the gap
+    beside the cell on either side: glare or a frame crossing it, not a segment, which ends
+    within its cell."""
+    y0, y1 = int(cell.y0 + rows[0] * cell.h), int(cell.y0 + rows[1] * cell.h)
+    for u0, u1 in ((-0.15, -0.03), (1.03, 1.15)):
+        x0, x1 = max(int(cell.x0 + u0 * cell.w), 0), min(int(cell.x0 + u1 * cell.w), ink.shape[1])
+        box = ink[max(y0, 0):y1, x0:x1]
+        if box.size and box.mean() >= 0.35:
+            return True
+    return False
 
 
 _BITS = np.array([[(code >> i) & 1 for i in range(7)] for code in GLYPHS], bool)
@@ -538,7 +555,7 @@ def _decode_cells(response: np.ndarray, inside: np.ndarray, cells: list[Cell]
             if (alt[0].isdigit(), alt[1]) > (decoded[i][0].isdigit(), decoded[i][1]):
                 cells[i], levels[i], decoded[i] = Cell(c.other), v, alt
     kept = [i for i, (c, (ch, conf)) in enumerate(zip(cells, decoded))
-            if not c.inferred or (ch.isdigit() and conf >= 0.6)]
+            if not c.inferred or (ch.isdigit() and conf >= 0.4)]
     kept = _drop_overlapping(kept, cells, decoded)
     return [cells[i] for i in kept], [levels[i] for i in kept], [decoded[i] for i in kept]
 

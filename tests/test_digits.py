@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from aeromap.digit_sequence import read_frames
 from aeromap.digits import GLYPHS, code_of, read_image
 from aeromap.panel_sim import PanelSpec, panel_sequence
 
@@ -20,26 +21,19 @@ def test_every_digit_and_its_variants_has_one_glyph():
     assert len(GLYPHS) == len(set(GLYPHS))
 
 
-def _crop(frame, margin: float = 0.35) -> np.ndarray:
-    """The frame around its truth corners (the display with some wall around it)."""
-    x0, y0 = frame.corners.min(axis=0)
-    x1, y1 = frame.corners.max(axis=0)
-    mx, my = margin * (x1 - x0), margin * (y1 - y0)
-    h, w = frame.image.shape[:2]
-    return frame.image[int(max(y0 - my, 0)):int(min(y1 + my, h)), int(max(x0 - mx, 0)):int(min(x1 + mx, w))]
-
-
-@pytest.mark.parametrize("display", ["led", "lcd"])
-def test_rendered_panels_read_exactly(display):
-    """Multi-digit panels with a decimal point, in perspective, one frame per reading."""
-    spec = PanelSpec(seed=31, display=display, digits=4, decimal_point=True, periods=12,
-                     frames_per_period=1, noise=3.0, tilt_deg=15.0)
-    frames = list(panel_sequence(spec))
-    polarity = "bright" if display == "led" else "dark"
-    read = [read_image(_crop(f), polarity).text for f in frames]
-    truth = [f.text.strip() for f in frames]
-    right = sum(r == t for r, t in zip(read, truth))
-    assert right >= 11, list(zip(read, truth))
+@pytest.mark.parametrize("display, at_least", [("led", 22), ("lcd", 16)])
+def test_single_rendered_frames_read_without_help_from_other_frames(display, at_least):
+    """24 panels on 24 walls (12 from a still camera, 12 hovering), one frame each: the face
+    found and rectified, the reading from that frame alone (no integration, no layout learnt).
+    LCD digits, dark on a light face, are the harder ones in a single frame."""
+    right = 0
+    for seed in range(40, 52):
+        for motion in ("static", "moving"):
+            spec = PanelSpec(seed=seed, display=display, motion=motion, periods=1, frames_per_period=1)
+            frame = next(iter(panel_sequence(spec)))
+            polarity = "bright" if display == "led" else "dark"
+            right += next(read_frames([("f", frame.image)], polarity=polarity)).text == frame.text.strip()
+    assert right >= at_least
 
 
 def test_a_blank_image_reads_nothing():
