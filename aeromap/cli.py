@@ -168,6 +168,31 @@ def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: f
     click.echo(f"{summary['photos']} photos in {out / 'images'}, truth in {out / 'truth'}")
 
 
+@main.command("simulate-panel")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--seed", default=0, show_default=True)
+@click.option("--display", type=click.Choice(["led", "lcd"]), default="led", show_default=True)
+@click.option("--motion", type=click.Choice(["static", "moving"]), default="static", show_default=True,
+              help="static: a landed drone; moving: hovering, with drift and rolling-shutter wobble.")
+@click.option("--digits", "n_digits", default=1, show_default=True)
+@click.option("--periods", default=8, show_default=True, help="Readings shown, one after the other.")
+@click.option("--frames-per-period", default=15, show_default=True)
+@friendly_errors
+def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: int, periods: int,
+                   frames_per_period: int) -> None:
+    """A synthetic video of a seven-segment panel on a wall seen by a drone camera: frames and
+    truth.json (the reading, its period and the panel's corners in every frame).
+
+    \b
+    Example:  aeromap simulate-panel /tmp/panel --motion moving && aeromap digits /tmp/panel --polarity bright
+    """
+    from aeromap.panel_sim import PanelSpec, write_sequence
+
+    spec = PanelSpec(seed=seed, display=display, motion=motion, digits=n_digits, decimal_point=n_digits > 1,
+                     periods=periods, frames_per_period=frames_per_period)
+    click.echo(f"wrote {write_sequence(out, spec)}")
+
+
 @main.command("map")
 @click.argument("photos_dir", type=click.Path(path_type=Path))
 @click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")

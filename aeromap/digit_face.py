@@ -29,10 +29,10 @@ def find_faces(image: np.ndarray, near: np.ndarray | None = None, count: int = 3
     ``image`` ((H, W) uint8, ink bright): those whose outline fills 95 % of its quadrilateral
     first (a face merged with its shadow or a cable does not), then the largest.
 
-    A face: a dark four-cornered region (below Otsu's level or the 30th or 50th percentile of
-    the search area, cut from cables and edges touching it by an opening, holes such as the
-    digits filled) that holds bright strokes, covers 1–50 % of the search area and stays clear
-    of its edges. ``near``: the face's corners in the previous frame; only twice its size around
+    A face: a dark four-cornered region (below Otsu's level or the 10th, 20th, 30th or 50th
+    percentile of the search area, cut from cables and edges touching it by an opening, holes
+    such as the digits filled) that holds bright strokes, covers 1–50 % of the search area and
+    stays clear of its edges. ``near``: the face's corners in the previous frame; only twice its size around
     it is searched, and faces of more than 1.5 times or less than 2/3 its area are refused.
     """
     h, w = image.shape
@@ -48,7 +48,7 @@ def find_faces(image: np.ndarray, near: np.ndarray | None = None, count: int = 3
     otsu, _ = cv2.threshold(blur, 0, 1, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
     k = max(3, min(image.shape) // 40)
     found: list[tuple[float, np.ndarray]] = []
-    for level in {otsu, *np.percentile(blur, [30, 50])}:
+    for level in {otsu, *np.percentile(blur, [10, 20, 30, 50])}:
         dark = cv2.morphologyEx((blur <= level).astype(np.uint8), cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
         contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         for c in contours:

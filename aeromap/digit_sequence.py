@@ -210,7 +210,7 @@ class SequenceReader:
         recent = np.max(np.stack(self._recent), axis=0)
         self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
         if self._model is not None:
-            text, confidence = read_panel(self._model, recent)
+            text, confidence = read_panel(self._model, recent, "skeleton" if self._moving else "templates")
             if text and "?" not in text:
                 self._misses = 0
                 return text, confidence, quad

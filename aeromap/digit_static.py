@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from aeromap.digit_skeleton import classify
 from aeromap.digits import GLYPHS, Reading, _SAMPLES
 
 #: Height of the rectified row in canonical pixels.
@@ -152,12 +153,13 @@ def _levels(warped: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
     return np.array([_box_mean(warped, cell, b) for b in _SAMPLES[:7]] + [_box_mean(warped, cell, _POINT)])
 
 
-def read_panel(model: PanelModel, image: np.ndarray) -> tuple[str, float]:
+def read_panel(model: PanelModel, image: np.ndarray, method: str = "templates") -> tuple[str, float]:
     """The reading of one frame ((H, W) uint8, ink bright) through ``model``, and a confidence.
 
-    Each segment is lit when above halfway between its lit level and the ground; the lit
-    segments are matched to the nearest template (one segment off is tolerated at half the
-    confidence; more give '?'; no segment lit is a blank).
+    Each segment is lit when above halfway between its lit level and the ground; no segment lit
+    is a blank. ``method`` "templates": the lit segments are matched to the nearest template
+    (one segment off is tolerated at half the confidence; more give '?'); "skeleton": the cell's
+    ink (above the same halfway level) is named by its skeleton (:mod:`aeromap.digit_skeleton`).
     """
     warped = warp(model, image)
     text, confidence = "", 1.0
@@ -170,12 +172,20 @@ def read_panel(model: PanelModel, image: np.ndarray) -> tuple[str, float]:
             text += " "
             confidence = min(confidence, float(np.clip(-margin[:7].max(), 0, 1)))
             continue
+        point = "." if has_point and margin[7] > 0 else ""
+        if method == "skeleton":
+            margin_px = (cell[1] - cell[0]) // 5
+            strip = warped[:, max(cell[0] - margin_px, 0):cell[1] + margin_px]
+            ink = strip > model.ground + float(np.median(half[:7]))
+            char, conf = classify(ink)
+            text, confidence = text + char + point, min(confidence, conf)
+            continue
         errors = (_BITS != lit).sum(axis=1)
         best = int(np.argmin(errors))
         ties = [i for i in np.flatnonzero(errors == errors[best]) if _CHARS[i] != _CHARS[best]]
         if errors[best] > 1 or ties:
             return text + "?", 0.0
-        text += _CHARS[best] + ("." if has_point and margin[7] > 0 else "")
+        text += _CHARS[best] + point
         conf = float(np.clip(np.abs(margin[:7]).min(), 0, 1)) * (0.5 if errors[best] else 1.0)
         confidence = min(confidence, conf)
     return text.strip(), confidence

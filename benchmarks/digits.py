@@ -89,9 +89,12 @@ def score_set(name: str, pairs: list[tuple[Path, str]], show: bool) -> dict:
 
 
 SEQUENCES = {
-    "static LED": PanelSpec(seed=11, motion="static", periods=12, frames_per_period=15, blank_segments=0.2),
+    "static LED, flicker": PanelSpec(seed=11, motion="static", periods=12, frames_per_period=15, blank_segments=0.2),
     "moving LED": PanelSpec(seed=12, motion="moving", periods=12, frames_per_period=15),
     "static LCD": PanelSpec(seed=13, motion="static", display="lcd", periods=12, frames_per_period=15),
+    "moving LCD": PanelSpec(seed=15, motion="moving", display="lcd", periods=12, frames_per_period=15),
+    "static 4-digit LED": PanelSpec(seed=16, motion="static", digits=4, decimal_point=True,
+                                    periods=12, frames_per_period=15),
     "moving 4-digit LED": PanelSpec(seed=14, motion="moving", digits=4, decimal_point=True,
                                     periods=12, frames_per_period=15),
 }

@@ -2,6 +2,7 @@
 
     python docs/figures.py ortho OUT.jpg ORTHO.tif [REFERENCE.tif]   # overview, or side by side
     python docs/figures.py crop OUT.jpg ORTHO.tif COL ROW [WIDTH HEIGHT]   # full resolution
+    python docs/figures.py digits OUT.jpg POLARITY IMAGE...   # readings drawn on the images
 """
 
 from __future__ import annotations
@@ -46,6 +47,30 @@ def crop(out: str, ortho: str, col: str, row: str, width: str = "1400", height: 
     cv2.imwrite(out, cv2.cvtColor(np.moveaxis(rgb, 0, 2), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 88])
 
 
+def digits(out: str, polarity: str, *images: str) -> None:
+    """Each image read on its own (``aeromap digits IMAGE --polarity POLARITY``), the display's
+    quadrilateral and the reading drawn on it, in a sheet of tiles 320 px wide."""
+    from aeromap.digit_sequence import read_frames
+
+    tiles = []
+    for path in images:
+        image = cv2.imread(path)
+        reading = next(read_frames([(path, image)], polarity=polarity))
+        scale = 320 / image.shape[1]
+        tile = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        if reading.quad is not None:
+            cv2.polylines(tile, [np.round(reading.quad * scale).astype(np.int32)], True, (0, 255, 0), 2)
+        tile = cv2.copyMakeBorder(tile, 28, 0, 0, 0, cv2.BORDER_CONSTANT, value=(0, 0, 0))
+        cv2.putText(tile, reading.text or "-", (6, 21), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 255, 255), 2)
+        tiles.append(tile)
+    height = max(t.shape[0] for t in tiles)
+    tiles = [cv2.copyMakeBorder(t, 0, height - t.shape[0], 0, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255)) for t in tiles]
+    per_row = min(4, len(tiles))
+    rows = [np.hstack(tiles[i:i + per_row] + [np.full_like(tiles[0], 255)] * (per_row - len(tiles[i:i + per_row])))
+            for i in range(0, len(tiles), per_row)]
+    cv2.imwrite(out, np.vstack(rows), [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+
 if __name__ == "__main__":
-    commands = {"ortho": main, "crop": crop}
+    commands = {"ortho": main, "crop": crop, "digits": digits}
     commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -64,3 +64,14 @@ def test_gaspump_cropped_photos_read_at_least_95_percent():
 def test_gaspump_uncropped_photos_read_at_least_85_percent():
     rate, misses = _rate(_gaspump(shared("sevenseg_gaspumpocr", "tests", "single_line_not_cropped")))
     assert rate >= 0.85, misses
+
+
+def test_skeleton_tree_names_held_out_glyphs():
+    """The hovering method's classifier on glyphs drawn with other random styles than it was
+    trained on (thickness, gaps, slant, scale, offset, blur)."""
+    from aeromap.digit_skeleton import _render, classify
+
+    rng = np.random.default_rng(5)
+    shapes = [(code, char) for code, char in GLYPHS.items() if char.isdigit()]
+    right = sum(classify(_render(code, rng))[0] == char for code, char in shapes for _ in range(20))
+    assert right >= 0.9 * 20 * len(shapes)
