@@ -47,7 +47,8 @@ def find_faces(image: np.ndarray, near: np.ndarray | None = None, count: int = 3
     blur = cv2.GaussianBlur(image, (5, 5), 0)
     otsu, _ = cv2.threshold(blur, 0, 1, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
     k = max(3, min(image.shape) // 40)
-    found: list[tuple[float, np.ndarray]] = []
+    near_area = cv2.contourArea(near.astype(np.float32)) if near is not None else 0.0
+    found: list[tuple[bool, float, np.ndarray]] = []
     for level in {otsu, *np.percentile(blur, [10, 20, 30, 50])}:
         dark = cv2.morphologyEx((blur <= level).astype(np.uint8), cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
         contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -57,7 +58,7 @@ def find_faces(image: np.ndarray, near: np.ndarray | None = None, count: int = 3
                 continue
             area = cv2.contourArea(quad.astype(np.float32))
             fill = cv2.contourArea(c) / max(area, 1.0)
-            if near is not None and not 2 / 3 <= area / max(cv2.contourArea(near.astype(np.float32)), 1.0) <= 1.5:
+            if near is not None and not 2 / 3 <= area / max(near_area, 1.0) <= 1.5:
                 continue
             if all(np.abs(quad - q).max() > 4 for *_, q in found):
                 found.append((fill >= 0.95, area, quad))

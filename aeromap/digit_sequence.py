@@ -135,14 +135,16 @@ class SequenceReader:
     where the display stays put whether the camera is still or hovering; the last frames are
     integrated there (segments dark in one frame are lit in another) and read
     (:func:`aeromap.digits.read_image`) until the integral of all frames shows an '8' in every
-    cell; from then on each frame is read through that layout by templates
-    (:mod:`aeromap.digit_static`). ``mode`` "static" (landed) keeps the face's first corners;
-    "moving" (hovering) follows them frame by frame; "auto" keeps them until the face moves by
-    more than 2 % of the frame. Without a face (a crop of a display, no panel around it),
-    frames are read whole. ``polarity`` as in
-    :func:`aeromap.digits.read_image`; ``color``: an LED colour of :data:`HUES`, "any" or
-    "auto": LED segments (bright polarity) are read from their brightest channel
-    (:func:`color_likeness`), LCD segments from the grey levels.
+    cell; from then on each cell is read through that layout (:mod:`aeromap.digit_static`).
+
+    ``mode`` "static" (landed) keeps the face's first corners and reads cells by templates;
+    "moving" (hovering) follows the corners frame by frame and reads cells by their skeleton
+    (:mod:`aeromap.digit_skeleton`); "auto" is static until the face moves by more than 2 % of
+    the frame. Without a face (a crop of a display, no panel around it), frames are read whole.
+    ``polarity`` as in :func:`aeromap.digits.read_image`, and the face is sought only when it
+    is known; ``color``: an LED colour of :data:`HUES`, "any" or "auto": LED segments (bright
+    polarity) are read from their brightest channel (:func:`color_likeness`), LCD segments from
+    the grey levels.
     """
 
     def __init__(self, mode: str = "auto", polarity: str = "auto", color: str = "auto", integrate: int = 3):
@@ -177,7 +179,9 @@ class SequenceReader:
             self._reset(image.shape)
         text, confidence, quad = "", 0.0, None
         if self.polarity != "auto":
-            text, confidence, quad = self._read_face(image)
+            # a named colour darkens the wall as much as the face: the face is sought by value
+            track = color_likeness(frame, "any") if self.color not in ("auto", "any") else image
+            text, confidence, quad = self._read_face(image, track)
         if not text:
             reading = read_image(image, self._reader_polarity)
             if reading.valid:
@@ -198,11 +202,11 @@ class SequenceReader:
     def _reader_polarity(self) -> str:
         return "auto" if self.polarity == "auto" else "bright"
 
-    def _read_face(self, image: np.ndarray) -> tuple[str, float, np.ndarray | None]:
-        """Find the face (near where it was), rectify the frame, integrate the last frames there
-        and read them: through the layout learnt from the integral of all frames once there is
-        one, else on their own."""
-        quad = self._track(image)
+    def _read_face(self, image: np.ndarray, track: np.ndarray) -> tuple[str, float, np.ndarray | None]:
+        """Find the face in ``track`` (near where it was), rectify ``image`` (the ink, bright)
+        into it, integrate the last frames there and read them: through the layout learnt from
+        the integral of all frames once there is one, else on their own."""
+        quad = self._track(track, image)
         if quad is None:
             return "", 0.0, None
         face = rectify(image, face_homography(quad, self._face_size), self._face_size)
@@ -222,11 +226,11 @@ class SequenceReader:
         reading = read_image(recent, "bright")
         return (reading.text, reading.confidence, quad) if reading.valid else ("", 0.0, quad)
 
-    def _track(self, image: np.ndarray) -> np.ndarray | None:
-        """The face's corners in this frame: near the last ones, else anew among the candidates
-        (the first whose rectified frame reads as digits)."""
+    def _track(self, track: np.ndarray, image: np.ndarray) -> np.ndarray | None:
+        """The face's corners in ``track``: near the last ones, else anew among the candidates
+        (the first in which ``image``, rectified, reads as digits)."""
         if self._face is not None:
-            near = find_faces(image, self._face)
+            near = find_faces(track, self._face)
             if near:
                 self._lost = 0
                 return self._follow(min(near, key=lambda q: np.abs(q - self._face).max()))
@@ -234,7 +238,7 @@ class SequenceReader:
             if self._lost <= (30 if not self._moving else 2):
                 return self._face         # not seen this time (glare, a cable): still there
             self._reset(self._shape)
-        for quad in find_faces(image):
+        for quad in find_faces(track):
             size = face_size(quad)
             if read_image(rectify(image, face_homography(quad, size), size), "bright").valid:
                 self._face, self._face_size = quad, size
@@ -242,9 +246,9 @@ class SequenceReader:
         return None
 
     def _follow(self, quad: np.ndarray) -> np.ndarray:
-        """The face's corners to use given those found: a still camera keeps its first corners
-        (in auto mode, until the face moves by more than 2 % of the frame: then the moving
-        method takes over); a moving one takes the new ones."""
+        """The corners to use, given those found nearest the last: a still camera keeps its
+        first ones (in auto mode until the face moves by more than 2 % of the frame, when the
+        moving method takes over); a moving camera takes the new ones."""
         if not self._moving:
             if self.mode == "static" or np.abs(quad - self._face).max() <= 0.02 * max(self._shape):
                 return self._face
@@ -318,7 +322,8 @@ def _absorb_short(runs: list[list], min_frames: int) -> list[list]:
             right = runs[i + 1] if i + 1 < len(runs) else None
             if left is None and right is None:
                 break
-            target = left if right is None or (left is not None and left[1] - left[0] >= right[1] - right[0]) else right
+            longer_left = left is not None and (right is None or left[1] - left[0] >= right[1] - right[0])
+            target = left if longer_left else right
             target[0], target[1] = min(target[0], first), max(target[1], last)
             runs.pop(i)
             changed = True

@@ -1,16 +1,18 @@
-"""The landed method: a display seen by a still camera, rectified once and then read by templates.
+"""A display's layout learnt once from integrated frames, then each frame read through it.
 
-The frames of a still camera are integrated (the brightest value per pixel, ink made bright)
-until every segment has been lit at least once, so that the integral shows a full '8' in every
-digit position. Then the row of 8s is read once for its layout, its four corners are taken from
-the outline of its ink (convex hull reduced to a quadrilateral), and a homography maps the row to
-a fixed-size upright image: ``CELL_HEIGHT`` pixels high, with the digit cells where the reading
-put them. From then on each frame is warped by that homography and every segment is sampled
-where it lies; a segment is lit when it is brighter than halfway between its level in the
-integral (lit) and the ground's. The lit segments are compared with the ten digit templates.
+Frames of a display that stays put (a still camera, or any camera once the frames are rectified
+into the panel's face) are integrated (the brightest value per pixel, ink made bright) until
+every segment has been lit at least once, so that the integral shows a full '8' in every digit
+position. Then the row of 8s is read once for its layout, its four corners are taken from its
+outer edges (lines fitted robustly to the outermost ink), and a homography maps the row to a
+fixed-size upright image, ``CELL_HEIGHT`` pixels high, with the digit cells where the reading put
+them. From then on each frame is warped by that homography and every segment is sampled where it
+lies; a segment is lit when it is brighter than halfway between its level in the integral (lit)
+and the ground's. The lit segments are compared with the digit templates (the landed method), or
+the cell's ink is named by its skeleton (the hovering method, :mod:`aeromap.digit_skeleton`).
 
-Frames: *image* pixels (x right, y down) of the camera frame; *canonical* pixels of the
-rectified row, (0, 0) at its top-left corner, the row's height ``CELL_HEIGHT``.
+Frames: *image* pixels (x right, y down) of the frame read; *canonical* pixels of the rectified
+row, (0, 0) at its top-left corner, the row's height ``CELL_HEIGHT``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import cv2
 import numpy as np
 
 from aeromap.digit_skeleton import classify
-from aeromap.digits import GLYPHS, Reading, _SAMPLES
+from aeromap.digits import GLYPHS, SAMPLE_BOXES, Reading
 
 #: Height of the rectified row in canonical pixels.
 CELL_HEIGHT = 64
@@ -107,14 +109,14 @@ def fit_panel(integral: np.ndarray, reading: Reading) -> PanelModel | None:
     width = int(round(CELL_HEIGHT * (x1 - x0) / height))
     target = np.float32([[0, 0], [width, 0], [width, CELL_HEIGHT], [0, CELL_HEIGHT]])
     homography = cv2.getPerspectiveTransform(quad.astype(np.float32), target)
-    cells = [(int(round((d.box[0] - x0) / (x1 - x0) * width)), int(round((d.box[2] - x0) / (x1 - x0) * width)))
-             for d in digits]
+    to_canonical = lambda x: int(round((x - x0) / (x1 - x0) * width))
+    cells = [(to_canonical(d.box[0]), to_canonical(d.box[2])) for d in digits]
     pad = int(0.5 * CELL_HEIGHT)
     model = PanelModel(homography, (width + pad, CELL_HEIGHT), cells, [d.point for d in digits],
                        np.zeros((len(cells), 8)), 0.0)
     warped = warp(model, integral)
     lit = np.array([_levels(warped, c) for c in cells])
-    counters = [_box_mean(warped, c, box) for c in cells for box in _SAMPLES[7:]]
+    counters = [_box_mean(warped, c, box) for c in cells for box in SAMPLE_BOXES[7:]]
     return PanelModel(homography, model.size, cells, model.points, lit, float(np.median(counters)))
 
 
@@ -150,7 +152,7 @@ _POINT = np.array([1.02, 1.3, 0.84, 1.0])
 
 def _levels(warped: np.ndarray, cell: tuple[int, int]) -> np.ndarray:
     """(8,) mean levels of the 7 segments and the decimal point of one cell."""
-    return np.array([_box_mean(warped, cell, b) for b in _SAMPLES[:7]] + [_box_mean(warped, cell, _POINT)])
+    return np.array([_box_mean(warped, cell, b) for b in SAMPLE_BOXES[:7]] + [_box_mean(warped, cell, _POINT)])
 
 
 def read_panel(model: PanelModel, image: np.ndarray, method: str = "templates") -> tuple[str, float]:

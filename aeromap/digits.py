@@ -40,7 +40,7 @@ def code_of(segments: str) -> int:
 GLYPHS: dict[int, str] = {code_of(s): ch for ch, shapes in _SHAPES.items() for s in shapes}
 
 #: Where each segment lies in a cell: (u0, u1, v0, v1) sampling boxes, in segment order.
-_SAMPLES = np.array([
+SAMPLE_BOXES = np.array([
     (0.30, 0.70, 0.00, 0.16),   # a
     (0.72, 1.00, 0.16, 0.42),   # b
     (0.72, 1.00, 0.58, 0.84),   # c
@@ -382,7 +382,7 @@ def segment_levels(response: np.ndarray, inside: np.ndarray, cell: Cell) -> tupl
     whose ink runs on beside the cell is glare, not a segment. Where a box is mostly outside the photo
     (``inside``, as in :func:`cells_of`): NaN (unknown) in a cut cell, 0 (unlit) in a whole one.
     """
-    levels = np.full(len(_SAMPLES), np.nan if cell.cut else 0.0)
+    levels = np.full(len(SAMPLE_BOXES), np.nan if cell.cut else 0.0)
     inferred, cell = cell.inferred, cell.box
     top, bottom = max(cell.y0, 0), min(cell.y1, response.shape[0])
     left, right = max(cell.x0, 0), min(cell.x1, response.shape[1])
@@ -393,7 +393,7 @@ def segment_levels(response: np.ndarray, inside: np.ndarray, cell: Cell) -> tupl
     level, _ = cv2.threshold(patch[seen_here].reshape(1, -1), 0, 1,
                              cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     ink = (patch > level) & seen_here
-    for i, (u0, u1, v0, v1) in enumerate(_SAMPLES):
+    for i, (u0, u1, v0, v1) in enumerate(SAMPLE_BOXES):
         x0, x1 = cell.x0 + u0 * cell.w, cell.x0 + u1 * cell.w
         y0, y1 = cell.y0 + v0 * cell.h, cell.y0 + v1 * cell.h
         xa, xb = max(int(round(x0)), left) - left, min(int(round(x1)), right) - left
@@ -402,7 +402,7 @@ def segment_levels(response: np.ndarray, inside: np.ndarray, cell: Cell) -> tupl
         if seen >= 0.5 * (x1 - x0) * (y1 - y0):
             levels[i] = ink[ya:yb, xa:xb].sum() / seen
     for i in (0, 3, 6) if inferred else ():     # a, d, g where no glyph vouches for a digit
-        if _runs_out(response > level, cell, _SAMPLES[i][2:]):
+        if _runs_out(response > level, cell, SAMPLE_BOXES[i][2:]):
             levels[i] = 0.0
     return levels, float(np.percentile(patch[seen_here], 95))
 
@@ -457,7 +457,8 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
     if errors[best] > 1 or tied:
         return "?", 0.0
     v = levels[known]
-    margins = np.where(v > threshold, (v - threshold) / max(FULL - threshold, 0.05), (threshold - v) / (threshold - EMPTY))
+    margins = np.where(v > threshold, (v - threshold) / max(FULL - threshold, 0.05),
+                       (threshold - v) / (threshold - EMPTY))
     margins = np.concatenate([margins, (LIT - counters) / (LIT - EMPTY)])   # ink in a counter
     return _CHARS[best], float(np.clip(margins.min(), 0, 1)) * (0.5 if errors[best] else 1.0)
 

@@ -67,30 +67,53 @@ class PanelSpec:
     seed: int = 0
     width: int = 640
     height: int = 480
-    digits: int = 1                  # digits on the panel (1 for IMAV; up to ~6 for meters)
-    decimal_point: bool = False      # when digits > 1, a lit decimal point at a random position per period
-    display: str = "led"             # "led": lit segments bright & saturated on a dark panel; "lcd": dark segments on a light grey/green/orange panel
-    color: tuple[int, int, int] = (255, 40, 30)  # RGB of lit LED segments (ignored for lcd)
-    frames_per_period: int = 15      # the reading changes every N frames
+    #: Digits on the panel (1 for the IMAV panel; up to about 6 for meters).
+    digits: int = 1
+    #: With several digits, a lit decimal point at a random position in each period.
+    decimal_point: bool = False
+    #: "led": lit segments bright and saturated on a dark face; "lcd": dark segments on a light
+    #: grey, green or orange face.
+    display: str = "led"
+    #: RGB of lit LED segments (not used for an LCD).
+    color: tuple[int, int, int] = (255, 40, 30)
+    #: The reading changes every this many frames.
+    frames_per_period: int = 15
     periods: int = 8
-    motion: str = "static"           # "static": fixed camera (small sub-pixel jitter only); "moving": hovering drone: smooth random drift of the panel in the image (translation of up to ~8 % of the frame, rotation up to ~5°, scale ±10 %) per frame, plus rolling-shutter wobble (each image row shifted horizontally by a sinusoid of a few pixels whose phase changes per frame)
-    panel_height: float = 0.35       # panel height as a fraction of the frame height (mean; reduced when a many-digit panel would be wider than ~70 % of the frame)
-    tilt_deg: float = 25.0           # max out-of-plane view angle: the panel is seen in perspective (random yaw/pitch within ±tilt per sequence)
-    slant_deg: float = 8.0           # italic slant of the digit glyphs (0 … 12°, common on real displays)
-    noise: float = 6.0               # Gaussian noise sigma (grey levels)
-    blur: float = 1.0                # Gaussian blur sigma in pixels (motion mode adds a little motion blur)
-    lighting: float = 0.3            # lighting changes: a slow gain change of up to ±lighting over the sequence plus a soft brightness gradient across the frame
-    blank_segments: float = 0.0      # probability per frame that a random subset of lit segments is dark (LED multiplexing / refresh flicker); the reader must integrate over frames
+    #: "static": a fixed camera (sub-pixel jitter only); "moving": a hovering drone, the panel
+    #: drifting smoothly in the image (up to about 8 % of the frame, 5° of rotation, ±10 % of
+    #: scale) with rolling-shutter wobble (rows shifted by a sinusoid of a few pixels whose phase
+    #: changes per frame) and a little motion blur.
+    motion: str = "static"
+    #: Panel height as a fraction of the frame height (mean; reduced when a many-digit panel
+    #: would be wider than about 70 % of the frame).
+    panel_height: float = 0.35
+    #: Largest out-of-plane view angle: random yaw and pitch within ±tilt per sequence.
+    tilt_deg: float = 25.0
+    #: Italic slant of the glyphs (0–12° is common on real displays).
+    slant_deg: float = 8.0
+    #: Gaussian noise sigma, grey levels.
+    noise: float = 6.0
+    #: Gaussian blur sigma, pixels.
+    blur: float = 1.0
+    #: A slow gain change of up to ±lighting over the sequence plus a soft brightness gradient.
+    lighting: float = 0.3
+    #: Probability per frame that a random subset of the lit segments is dark (LED multiplexing,
+    #: refresh flicker): a reader must integrate over frames.
+    blank_segments: float = 0.0
 
 
 @dataclass(frozen=True)
 class PanelFrame:
     """One rendered frame and its truth."""
 
-    image: np.ndarray        # (H, W, 3) uint8, BGR (OpenCV order)
-    text: str                # true reading shown, e.g. "7" or "12.5" (the decimal point as '.'; unlit digit positions as ' ')
-    period: int              # index of the period (the reading changes when this changes)
-    corners: np.ndarray      # (4, 2) float, image pixel (x, y) of the panel's digit-area corners: top-left, top-right, bottom-right, bottom-left
+    #: (H, W, 3) uint8, BGR (OpenCV order).
+    image: np.ndarray
+    #: The reading shown, e.g. "7" or "12.5" ('.' the decimal point, ' ' an unlit digit).
+    text: str
+    #: Index of the period (the reading changes when this changes).
+    period: int
+    #: (4, 2) float image pixels (x, y) of the digit area's corners: TL, TR, BR, BL.
+    corners: np.ndarray
 
 
 # ----------------------------------------------------------------------------------- panel design

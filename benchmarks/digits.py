@@ -12,7 +12,8 @@ the best single configuration found for these photos (``-d -1 -c digits -T closi
 no decimal point in that configuration, so both tools are also scored on the digits alone.
 
 Synthetic sequences (``aeromap.panel_sim``, 640 × 480): per mode, the share of periods whose
-voted reading is right and the frames per second of reading alone (rendering not timed).
+voted reading is right and the frames per second of reading alone (rendering not timed; the
+hovering method's decision tree is trained once before).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from pathlib import Path
 import cv2
 
 from aeromap.digit_sequence import FrameReading, SequenceReader, period_accuracy, vote
+from aeromap.digit_skeleton import classifier
 from aeromap.digits import read_image
 from aeromap.panel_sim import PanelSpec, panel_sequence
 
@@ -141,6 +143,9 @@ def main() -> None:
         print(f"{name:34s} {r['photos']:6d} {r['exact']:7d} {r['digits']:7d} "
               f"{r['ssocr_exact'] if r['ssocr_exact'] is not None else '-':>12} "
               f"{r['ssocr_digits'] if r['ssocr_digits'] is not None else '-':>13} {r['ms_per_photo']:6.1f}")
+    t = time.perf_counter()
+    classifier()           # the hovering method's decision tree, trained once per process
+    print(f"\nskeleton decision tree trained in {time.perf_counter() - t:.1f} s (once per process, not timed below)")
     print(f"\n{'sequence (640x480)':22s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} {'frames right':>12s} {'fps':>6s}")
     for name, spec in SEQUENCES.items():
         r = score_sequence(name, spec)

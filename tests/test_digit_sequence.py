@@ -89,6 +89,21 @@ def test_digits_command_writes_json_lines_for_frames_then_periods(tmp_path):
     assert [p["text"] for p in periods] == [truth[i]["text"].strip() for i in (0, 6, 12)]
 
 
+def test_digits_command_reads_red_leds_by_their_colour(tmp_path):
+    spec = PanelSpec(seed=8, periods=3, frames_per_period=6, noise=2.0, color=(255, 40, 30))
+    folder = write_sequence(tmp_path / "seq", spec)
+    result = CliRunner().invoke(main, ["digits", str(folder), "--json", "--color", "red"])
+    assert result.exit_code == 0, result.output
+    periods = [x["text"] for x in map(json.loads, result.stdout.splitlines()) if x["type"] == "period"]
+    truth = json.loads((folder / "truth.json").read_text())["frames"]
+    assert periods == [truth[i]["text"].strip() for i in (0, 6, 12)]
+
+
+def test_digits_command_refuses_an_unknown_colour(tmp_path):
+    result = CliRunner().invoke(main, ["digits", str(tmp_path), "--color", "purple"])
+    assert result.exit_code == 1 and "colour 'purple'" in result.output
+
+
 def test_digits_command_names_a_missing_input(tmp_path):
     result = CliRunner().invoke(main, ["digits", str(tmp_path / "nothing.png")])
     assert result.exit_code == 1
