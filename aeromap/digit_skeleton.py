@@ -25,7 +25,7 @@ from skimage.measure import euler_number, label, regionprops
 from skimage.morphology import skeletonize
 from sklearn.tree import DecisionTreeClassifier
 
-from aeromap.digits import GLYPHS, SEGMENTS
+from aeromap.digits import GLYPHS
 
 #: Cells are described at this size (height, width) in pixels.
 SIZE = (48, 28)
@@ -72,8 +72,8 @@ def _grid_counts(mask: np.ndarray) -> np.ndarray:
 
 
 def _segment_polygons(width: float, height: float, thickness: float, gap: float) -> list[np.ndarray]:
-    """The seven segments (in the order of :data:`SEGMENTS`, a…g) of an upright glyph as
-    hexagons, in a width × height box."""
+    """The seven segments (in the order of :data:`aeromap.digits.SEGMENTS`, a…g) of an upright
+    glyph as hexagons, in a width × height box."""
     t, g = thickness, gap
     half = t / 2
     xl, xr = half, width - half
