@@ -23,15 +23,10 @@ import cv2
 import numpy as np
 
 from aeromap.digit_skeleton import classify
-from aeromap.digits import GLYPHS, SAMPLE_BOXES, Reading
+from aeromap.digits import GLYPH_BITS, GLYPH_CHARS, SAMPLE_BOXES, Reading
 
 #: Height of the rectified row in canonical pixels.
 CELL_HEIGHT = 64
-
-_CODES = np.array(list(GLYPHS), np.int64)
-_CHARS = list(GLYPHS.values())
-_BITS = ((_CODES[:, None] >> np.arange(7)) & 1).astype(bool)     # (glyphs, 7)
-
 
 @dataclass(frozen=True)
 class PanelModel:
@@ -70,12 +65,10 @@ def _quad_of(ink: np.ndarray) -> np.ndarray | None:
         return None
     top, bottom = ys.min(), ys.max()
     h = bottom - top + 1
-    rows = np.arange(int(top + 0.15 * h), int(bottom - 0.15 * h) + 1)
-    left = np.array([[xs[ys == y].min(), y] for y in rows if np.any(ys == y)])
-    right = np.array([[xs[ys == y].max(), y] for y in rows if np.any(ys == y)])
-    cols = np.unique(xs)
-    tops = np.array([[x, ys[xs == x].min()] for x in cols])
-    bottoms = np.array([[x, ys[xs == x].max()] for x in cols])
+    left, right = _extremes(xs, ys)
+    middle = (left[:, 1] >= int(top + 0.15 * h)) & (left[:, 1] <= int(bottom - 0.15 * h))
+    left, right = left[middle], right[middle]
+    tops, bottoms = (v[:, ::-1] for v in _extremes(ys, xs))
     tops = tops[tops[:, 1] <= top + 0.1 * h]
     bottoms = bottoms[bottoms[:, 1] >= bottom - 0.1 * h]
     if min(len(left), len(right), len(tops), len(bottoms)) < 3:
@@ -83,6 +76,16 @@ def _quad_of(ink: np.ndarray) -> np.ndarray | None:
     lines = [_line(v) for v in (tops, right, bottoms, left)]
     return np.array([_meet(lines[3], lines[0]), _meet(lines[0], lines[1]),
                      _meet(lines[1], lines[2]), _meet(lines[2], lines[3])])
+
+
+def _extremes(values: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each distinct key, (value, key) rows of the smallest and of the largest value: (K, 2)
+    each, keys ascending."""
+    order = np.lexsort((values, keys))
+    values, keys = values[order], keys[order]
+    distinct, first = np.unique(keys, return_index=True)
+    last = np.r_[first[1:], len(keys)] - 1
+    return np.c_[values[first], distinct], np.c_[values[last], distinct]
 
 
 def fit_panel(integral: np.ndarray, reading: Reading) -> PanelModel | None:
@@ -182,12 +185,12 @@ def read_panel(model: PanelModel, image: np.ndarray, method: str = "templates") 
             char, conf = classify(ink)
             text, confidence = text + char + point, min(confidence, conf)
             continue
-        errors = (_BITS != lit).sum(axis=1)
+        errors = (GLYPH_BITS != lit).sum(axis=1)
         best = int(np.argmin(errors))
-        ties = [i for i in np.flatnonzero(errors == errors[best]) if _CHARS[i] != _CHARS[best]]
+        ties = [i for i in np.flatnonzero(errors == errors[best]) if GLYPH_CHARS[i] != GLYPH_CHARS[best]]
         if errors[best] > 1 or ties:
             return text + "?", 0.0
-        text += _CHARS[best] + point
+        text += GLYPH_CHARS[best] + point
         conf = float(np.clip(np.abs(margin[:7]).min(), 0, 1)) * (0.5 if errors[best] else 1.0)
         confidence = min(confidence, conf)
     return text.strip(), confidence

@@ -188,10 +188,6 @@ class Box:
     def h(self) -> int:
         return self.y1 - self.y0
 
-    def union(self, other: Box) -> Box:
-        return Box(min(self.x0, other.x0), min(self.y0, other.y0),
-                   max(self.x1, other.x1), max(self.y1, other.y1))
-
 
 def components(ink: np.ndarray, min_area: int) -> list[Box]:
     """Boxes of the 8-connected ink components that can be segments or glyphs: at least
@@ -369,7 +365,7 @@ FULL, EMPTY = 0.55, 0.05
 #: Two characters with as many mismatching segments are told apart when the levels differ from
 #: one's segments by this much less (summed over the segments) than from the other's.
 TIE = 0.3
-#: …and a cell holds a digit when its strongest response reaches this fraction of the row's.
+#: A cell holds a digit when its strongest response reaches this fraction of the row's.
 BLANK = 0.4
 
 
@@ -402,26 +398,28 @@ def segment_levels(response: np.ndarray, inside: np.ndarray, cell: Cell) -> tupl
         if seen >= 0.5 * (x1 - x0) * (y1 - y0):
             levels[i] = ink[ya:yb, xa:xb].sum() / seen
     for i in (0, 3, 6) if inferred else ():     # a, d, g where no glyph vouches for a digit
-        if _runs_out(response > level, cell, SAMPLE_BOXES[i][2:]):
+        if _runs_out(response, level, cell, SAMPLE_BOXES[i][2:]):
             levels[i] = 0.0
     return levels, float(np.percentile(patch[seen_here], 95))
 
 
-def _runs_out(ink: np.ndarray, cell: Box, rows: np.ndarray) -> bool:
-    """Whether ink at a horizontal segment's rows (v0, v1 of the cell) runs on through the gap
-    beside the cell on either side: glare or a frame crossing it, not a segment, which ends
-    within its cell."""
+def _runs_out(response: np.ndarray, level: float, cell: Box, rows: np.ndarray) -> bool:
+    """Whether ink (``response`` above ``level``) at a horizontal segment's rows (v0, v1 of the
+    cell) runs on through the gap beside the cell on either side: glare or a frame crossing it,
+    not a segment, which ends within its cell."""
     y0, y1 = int(cell.y0 + rows[0] * cell.h), int(cell.y0 + rows[1] * cell.h)
     for u0, u1 in ((-0.15, -0.03), (1.03, 1.15)):
-        x0, x1 = max(int(cell.x0 + u0 * cell.w), 0), min(int(cell.x0 + u1 * cell.w), ink.shape[1])
-        box = ink[max(y0, 0):y1, x0:x1]
+        x0, x1 = max(int(cell.x0 + u0 * cell.w), 0), min(int(cell.x0 + u1 * cell.w), response.shape[1])
+        box = response[max(y0, 0):y1, x0:x1] > level
         if box.size and box.mean() >= 0.35:
             return True
     return False
 
 
-_BITS = np.array([[(code >> i) & 1 for i in range(7)] for code in GLYPHS], bool)
-_CHARS = list(GLYPHS.values())
+#: (glyphs, 7) bool: the lit segments of each glyph, in the order of :data:`GLYPHS`…
+GLYPH_BITS = np.array([[(code >> i) & 1 for i in range(7)] for code in GLYPHS], bool)
+#: …and its character.
+GLYPH_CHARS = list(GLYPHS.values())
 
 
 def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, float]:
@@ -446,11 +444,11 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
         return " ", 0.5      # the cell lies mostly outside the photo: what is there is unseen
     threshold = max(LIT, RELATIVE * np.nanmax(levels))
     lit = np.where(known, levels > threshold, False)
-    errors = ((_BITS != lit) & known).sum(axis=1)
-    distance = np.where(known, np.abs(_BITS - np.clip(np.nan_to_num(levels), 0, 1)), 0).sum(axis=1)
+    errors = ((GLYPH_BITS != lit) & known).sum(axis=1)
+    distance = np.where(known, np.abs(GLYPH_BITS - np.clip(np.nan_to_num(levels), 0, 1)), 0).sum(axis=1)
     order = np.lexsort((distance, errors))
     best = order[0]
-    rivals = [o for o in order[1:] if _CHARS[o] != _CHARS[best]]
+    rivals = [o for o in order[1:] if GLYPH_CHARS[o] != GLYPH_CHARS[best]]
     runner = rivals[0] if rivals else None
     tied = runner is not None and errors[runner] == errors[best] and \
         distance[runner] - distance[best] < TIE
@@ -460,7 +458,7 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
     margins = np.where(v > threshold, (v - threshold) / max(FULL - threshold, 0.05),
                        (threshold - v) / (threshold - EMPTY))
     margins = np.concatenate([margins, (LIT - counters) / (LIT - EMPTY)])   # ink in a counter
-    return _CHARS[best], float(np.clip(margins.min(), 0, 1)) * (0.5 if errors[best] else 1.0)
+    return GLYPH_CHARS[best], float(np.clip(margins.min(), 0, 1)) * (0.5 if errors[best] else 1.0)
 
 
 # --------------------------------------------------------------------------- reading
@@ -625,11 +623,10 @@ def read_image(image: np.ndarray, polarity: str = "auto") -> Reading:
     choices = {"dark": [True], "bright": [False], "auto": [True, False]}[polarity]
     best = NO_READING
     small, scale = _working(gray)
-    windows = [Box(0, 0, gray.shape[1], gray.shape[0])] + panels(small)
+    windows = [Box(0, 0, gray.shape[1], gray.shape[0])]
+    windows += [Box(*(int(round(v / scale)) for v in (b.x0, b.y0, b.x1, b.y1))) for b in panels(small)]
     for dark in choices:
         for win in windows:
-            if win.x0 or win.y0:
-                win = Box(*(int(round(v / scale)) for v in (win.x0, win.y0, win.x1, win.y1)))
             reading = _read_window(gray[win.y0:win.y1, win.x0:win.x1], dark)
             if _score(reading) > _score(best):
                 quad = None if reading.quad is None else reading.quad + (win.x0, win.y0)
@@ -684,4 +681,4 @@ def _score(r: Reading) -> float:
         return -np.inf
     good = sum(d.char.isdigit() for d in r.digits)
     bad = r.text.count("?") + r.text.count(" ") + r.text.count("-")
-    return good - 1.0 * bad + 2 * r.confidence
+    return good - bad + 2 * r.confidence
