@@ -27,7 +27,7 @@ import numpy as np
 
 from aeromap.digit_face import face_homography, face_size, find_faces, rectify
 from aeromap.digit_static import PanelModel, fit_panel, read_panel
-from aeromap.digits import read_image
+from aeromap.digits import Reading, read_image
 from aeromap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -213,6 +213,7 @@ class SequenceReader:
         self._recent.append(face)
         recent = np.max(np.stack(self._recent), axis=0)
         self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
+        learn = self._model is None and self._index % 5 == 0
         if self._model is not None:
             text, confidence = read_panel(self._model, recent, "skeleton" if self._moving else "templates")
             if text and "?" not in text:
@@ -221,9 +222,9 @@ class SequenceReader:
             self._misses += 1
             if self._misses > 10:          # the layout no longer fits
                 self._forget_layout()
-        elif self._index % 5 == 0:
-            self._fit_layout(recent)
         reading = read_image(recent, "bright")
+        if learn:
+            self._fit_layout(recent, reading)
         return (reading.text, reading.confidence, quad) if reading.valid else ("", 0.0, quad)
 
     def _track(self, track: np.ndarray, image: np.ndarray) -> np.ndarray | None:
@@ -256,15 +257,12 @@ class SequenceReader:
         self._face = quad
         return quad
 
-    def _fit_layout(self, recent: np.ndarray) -> None:
+    def _fit_layout(self, recent: np.ndarray, now: Reading) -> None:
         """Learn the layout from the integral once it shows an '8' in every digit cell; kept
-        only if it reads the last frames as the reader does."""
+        only if it reads the last frames (``recent``, read as ``now``) as the reader does."""
         reading = read_image(self._integral, "bright")
         model = fit_panel(self._integral, reading) if reading.valid else None
-        if model is None:
-            return
-        now = read_image(recent, "bright")
-        if not now.valid or read_panel(model, recent)[0] == now.text:
+        if model is not None and (not now.valid or read_panel(model, recent)[0] == now.text):
             self._model = model
 
 
