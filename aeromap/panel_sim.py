@@ -881,6 +881,17 @@ def panel_sequence(spec: PanelSpec = PanelSpec()) -> Iterator[PanelFrame]:
                          _corners(layout, traj, t))
 
 
+def true_periods(frames: list[PanelFrame]) -> list[tuple[int, int, str]]:
+    """(first, last, reading) of each run of frames showing one reading (blanks stripped)."""
+    runs: list[list] = []
+    for i, frame in enumerate(frames):
+        if runs and runs[-1][2] == frame.text.strip():
+            runs[-1][1] = i
+        else:
+            runs.append([i, i, frame.text.strip()])
+    return [tuple(r) for r in runs]
+
+
 def write_sequence(out: Path, spec: PanelSpec) -> Path:
     """Frames as out/frame_0000.png … and out/truth.json ({"spec": asdict(spec), "frames":
     [{"file","text","period","corners"}]}); returns out."""

@@ -32,7 +32,7 @@ import cv2
 from aeromap.digit_sequence import FrameReading, SequenceReader, period_accuracy, vote
 from aeromap.digit_skeleton import classifier
 from aeromap.digits import read_image
-from aeromap.panel_sim import PanelSpec, panel_sequence
+from aeromap.panel_sim import PanelSpec, panel_sequence, true_periods
 
 DATA = Path(os.environ.get("AEROMAP_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 SSOCR = ["ssocr", "-d", "-1", "-c", "digits", "-T", "closing", "1"]
@@ -110,15 +110,9 @@ def score_sequence(name: str, spec: PanelSpec) -> dict:
     t = time.perf_counter()
     readings: list[FrameReading] = [reader.read(f"{i}", f.image) for i, f in enumerate(frames)]
     seconds = time.perf_counter() - t
-    truth = []
-    for i, f in enumerate(frames):
-        if truth and truth[-1][2] == f.text.strip() and truth[-1][1] == i - 1:
-            truth[-1][1] = i
-        else:
-            truth.append([i, i, f.text.strip()])
     frame_rate = sum(r.text == f.text.strip() for r, f in zip(readings, frames)) / len(frames)
-    return {"sequence": name, "frames": len(frames), "periods": len(truth),
-            "periods_right": round(period_accuracy(vote(readings), [tuple(t) for t in truth]), 3),
+    return {"sequence": name, "frames": len(frames), "periods": len(true_periods(frames)),
+            "periods_right": round(period_accuracy(vote(readings), true_periods(frames)), 3),
             "frames_right": round(frame_rate, 3), "fps": round(len(frames) / seconds, 1)}
 
 

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from aeromap.cli import main
 from aeromap.digit_sequence import FrameReading, SequenceReader, period_accuracy, vote
-from aeromap.panel_sim import PanelSpec, panel_sequence, write_sequence
+from aeromap.panel_sim import PanelSpec, panel_sequence, true_periods, write_sequence
 
 
 def _readings(texts: list[str]) -> list[FrameReading]:
@@ -31,23 +31,13 @@ def test_period_accuracy_counts_the_truth_periods_covered_by_the_right_reading()
     assert period_accuracy(periods, [(0, 4, "5"), (5, 9, "8"), (10, 14, "9")]) == pytest.approx(2 / 3)
 
 
-def _truth_periods(frames) -> list[tuple[int, int, str]]:
-    truth: list[list] = []
-    for i, f in enumerate(frames):
-        if truth and truth[-1][2] == f.text.strip():
-            truth[-1][1] = i
-        else:
-            truth.append([i, i, f.text.strip()])
-    return [tuple(t) for t in truth]
-
-
 def _period_rate(specs: list[PanelSpec], mode: str) -> float:
     right = total = 0
     for spec in specs:
         frames = list(panel_sequence(spec))
         reader = SequenceReader(mode, "dark" if spec.display == "lcd" else "bright")
         readings = [reader.read(str(i), f.image) for i, f in enumerate(frames)]
-        truth = _truth_periods(frames)
+        truth = true_periods(frames)
         right += period_accuracy(vote(readings), truth) * len(truth)
         total += len(truth)
     return right / total

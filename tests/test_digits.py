@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from aeromap.digit_sequence import read_frames
-from aeromap.digits import GLYPHS, code_of, read_image
+from aeromap.digits import _SHAPES, GLYPHS, code_of, read_image
 from aeromap.panel_sim import PanelSpec, panel_sequence
 
 from conftest import shared
@@ -18,7 +18,7 @@ def test_every_digit_and_its_variants_has_one_glyph():
     assert sorted(set(GLYPHS.values())) == list("-0123456789")
     assert GLYPHS[code_of("abcf")] == "7" and GLYPHS[code_of("abc")] == "7"
     assert GLYPHS[code_of("abcdefg")] == "8"
-    assert len(GLYPHS) == len(set(GLYPHS))
+    assert len(GLYPHS) == sum(len(shapes) for shapes in _SHAPES.values())   # no two shapes share a code
 
 
 @pytest.mark.parametrize("display, at_least", [("led", 22), ("lcd", 16)])
