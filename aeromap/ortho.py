@@ -62,11 +62,12 @@ def _project(model, cam, d, R_cw, C, e, n, z):
 
 @njit(parallel=True, cache=True)
 def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C: np.ndarray,
-                e0: float, n0: float, res: float, heights: np.ndarray, geo: np.ndarray, step: int,
+                affine: np.ndarray, heights: np.ndarray, geo: np.ndarray, step: int,
                 offset: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, score: np.ndarray) -> None:
-    """Project the terrain under the pixel centres of a grid window into one photo.
+    """Project the terrain under the pixel centres of a raster window into one photo.
 
-    The window's pixel (row r, col c) is at world ``(e0 + c·res, n0 − r·res)``; heights come from
+    The window's pixel (row r, col c) is at world ``(e0 + c·ec + r·er, n0 + c·nc + r·nr)`` with
+    ``affine`` = (e0, ec, er, n0, nc, nr) (a north-up grid: (e0, res, 0, n0, 0, −res)); heights come from
     the terrain grid ``heights`` with ``geo`` = (left, top, res), bilinearly. ``cam`` = (fx, fy,
     cx, cy, width, height, max r² of normalised rays). Points are projected exactly on a lattice
     every ``step`` pixels, starting ``offset`` = (rows, cols) before the window so that every
@@ -76,13 +77,15 @@ def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C:
     """
     rows, cols = map_x.shape
     ro, co = offset[0], offset[1]
+    e0, ec, er, n0, nc, nr = affine[0], affine[1], affine[2], affine[3], affine[4], affine[5]
     lr, lc = (rows - 1 + ro) // step + 2, (cols - 1 + co) // step + 2
     lu, lv, lt = np.empty((lr, lc)), np.empty((lr, lc)), np.empty((lr, lc))
     lok = np.empty((lr, lc), np.bool_)
     for i in prange(lr):
-        n = n0 - (i * step - ro) * res
+        r = i * step - ro
         for j in range(lc):
-            e = e0 + (j * step - co) * res
+            c = j * step - co
+            e, n = e0 + c * ec + r * er, n0 + c * nc + r * nr
             lu[i, j], lv[i, j], lt[i, j], lok[i, j] = _project(model, cam, d, R_cw, C, e, n,
                                                                height_at(heights, geo, e, n))
     for i in prange(lr - 1):
@@ -108,7 +111,7 @@ def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C:
                         map_x[r, c], map_y[r, c], score[r, c] = -1.0, -1.0, np.inf
                 else:
                     for c in range(c0, c1):
-                        e, n = e0 + c * res, n0 - r * res
+                        e, n = e0 + c * ec + r * er, n0 + c * nc + r * nr
                         u, v, t, ok = _project(model, cam, d, R_cw, C, e, n, height_at(heights, geo, e, n))
                         _store(cam, r, c, u, v, t, ok, map_x, map_y, score)
 
@@ -132,18 +135,28 @@ def project_grid(frame: Frame, sub: Grid, terrain: Terrain, camera: Camera | Non
     """``(map_x, map_y, score)`` (rows, cols) of the terrain under the window ``sub`` in
     ``frame`` (see :func:`backproject`); ``camera`` overrides the frame's (a reduced photo),
     ``step`` the lattice spacing (1 = every pixel exactly)."""
+    step = step or lattice_step(terrain, sub.res)
+    affine = np.array([sub.left + sub.res / 2, sub.res, 0.0, sub.top - sub.res / 2, 0.0, -sub.res])
+    offset = (round(-sub.top / sub.res) % step, round(sub.left / sub.res) % step)
+    return project_pixels(frame, affine, sub.shape, terrain, camera, step, offset)
+
+
+def project_pixels(frame: Frame, affine: np.ndarray, shape: tuple[int, int], terrain: Terrain,
+                   camera: Camera | None, step: int,
+                   offset: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(map_x, map_y, score)`` (rows, cols) = ``shape`` of the terrain under the pixel centres
+    ``affine`` = (e0, ec, er, n0, nc, nr) places in the site CRS (see :func:`backproject`), e.g. a
+    web-map tile's."""
     cam = camera or frame.camera
-    map_x, map_y = np.empty(sub.shape, np.float32), np.empty(sub.shape, np.float32)
-    score = np.empty(sub.shape, np.float32)
+    map_x, map_y = np.empty(shape, np.float32), np.empty(shape, np.float32)
+    score = np.empty(shape, np.float32)
     corners = cam.rays(np.array([[0.0, cam.width - 1.0, 0.0, cam.width - 1.0],
                                  [0.0, 0.0, cam.height - 1.0, cam.height - 1.0]]))
     max_r2 = 1.2 * float(np.max((corners[0] ** 2 + corners[1] ** 2) / corners[2] ** 2))
     params = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, max_r2])
-    step = step or lattice_step(terrain, sub.res)
-    offset = np.array([round(-sub.top / sub.res) % step, round(sub.left / sub.res) % step])
     backproject(cam.model_code, params, cam.dist_coeffs, np.ascontiguousarray(frame.pose.R_wc.T),
-                np.asarray(frame.pose.C, float), sub.left + sub.res / 2, sub.top - sub.res / 2,
-                sub.res, terrain.heights, terrain.geo, step, offset, map_x, map_y, score)
+                np.asarray(frame.pose.C, float), np.asarray(affine, float), terrain.heights, terrain.geo,
+                step, np.array(offset), map_x, map_y, score)
     return map_x, map_y, score
 
 

@@ -132,12 +132,12 @@ class TileRenderer:
         self._levels.clear()
 
 
-def encode(rgba: np.ndarray, ext: str = "png") -> bytes:
+def encode(rgba: np.ndarray, ext: str = "png", level: int = 3) -> bytes:
     """A (4, 256, 256) RGBA tile as PNG (lossless) or WebP (quality 90) bytes.
 
-    PNG level 3: 2.7 × faster to write than the default 6, files about 10 % larger."""
+    PNG ``level`` 3: 2.7 × faster to write than the default 6, files about 10 % larger."""
     bgra = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rgba, 0, 2)), cv2.COLOR_RGBA2BGRA)
-    params = [cv2.IMWRITE_PNG_COMPRESSION, 3] if ext == "png" else [cv2.IMWRITE_WEBP_QUALITY, 90]
+    params = [cv2.IMWRITE_PNG_COMPRESSION, level] if ext == "png" else [cv2.IMWRITE_WEBP_QUALITY, 90]
     ok, data = cv2.imencode(f".{ext}", bgra, params)
     if not ok:
         raise InputError(f"OpenCV cannot encode .{ext} tiles")
@@ -146,6 +146,8 @@ def encode(rgba: np.ndarray, ext: str = "png") -> bytes:
 
 def decode(path) -> np.ndarray | None:
     """A tile file as (4, 256, 256) RGBA, or None if there is none."""
+    if not Path(path).is_file():
+        return None
     bgra = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if bgra is None:
         return None
@@ -158,14 +160,14 @@ def tile_path(folder, z: int, x: int, y: int, ext: str = "png") -> Path:
     return Path(folder) / str(z) / str(x) / f"{y}.{ext}"
 
 
-def write_tile(folder, tile: morecantile.Tile, rgba: np.ndarray, ext: str = "png") -> bool:
+def write_tile(folder, tile: morecantile.Tile, rgba: np.ndarray, ext: str = "png", level: int = 3) -> bool:
     """Write the tile atomically; a tile without data is removed instead. Returns whether it has data."""
     path = tile_path(folder, tile.z, tile.x, tile.y, ext)
     if not rgba[3].any():
         path.unlink(missing_ok=True)
         return False
     with atomic_path(path) as tmp:
-        tmp.write_bytes(encode(rgba, ext))
+        tmp.write_bytes(encode(rgba, ext, level))
     return True
 
 
@@ -178,11 +180,10 @@ def parent_from_children(children: list[np.ndarray | None]) -> np.ndarray:
         if child is not None:
             r, c = divmod(i, 2)
             mosaic[:, r * TILE:(r + 1) * TILE, c * TILE:(c + 1) * TILE] = child
-    alpha = mosaic[3:] / 255.0
-    blocks = lambda a: a.reshape(a.shape[0], TILE, 2, TILE, 2).sum(axis=(2, 4))
-    weight = blocks(alpha)
-    rgb = blocks(mosaic[:3] * alpha) / np.maximum(weight, 1e-6)
-    return np.concatenate([rgb, weight * 255.0 / 4]).round().clip(0, 255).astype(np.uint8)
+    mosaic[:3] *= mosaic[3] / 255.0                                    # premultiplied by alpha
+    small = np.stack([cv2.resize(band, (TILE, TILE), interpolation=cv2.INTER_AREA) for band in mosaic])
+    small[:3] *= 255.0 / np.maximum(small[3], 1e-3)                    # 2 × 2 means, unpremultiplied
+    return (small + 0.5).clip(0, 255).astype(np.uint8)
 
 
 # ------------------------------------------------------------------------------ a whole layer

@@ -1,0 +1,447 @@
+"""``aeromap live``: the map grows photo by photo while the drone is still flying.
+
+A folder is watched (polled, so SD cards and network shares work too). A photo counts as landed
+once its size and modification time stay the same between two polls. Each landed photo is placed
+with its GPS/IMU tags (quick mode) over a DEM or the level plane at the take-off height, and
+projected straight into the web-map tiles of the highest zoom it touches: every tile pixel is
+traced through the terrain into the photo (:func:`aeromap.ortho.project_pixels`) and blended
+with what the tile already holds, the nearer-to-nadir photo winning, feathered across seams as in
+the batch quick-mode mosaic. The parents of the touched tiles are then merged from their four
+children up the pyramid, and ``layers.js`` gets a new version so that an open viewer fetches the
+visible tiles again without a reload.
+
+Everything needed to go on is on disk: the tiles, each top-zoom tile's per-pixel score (tan of
+the off-nadir angle it was taken at, ``live/scores``) and ``live/state.json`` (the site, the
+photos done and rejected). Restarting on the same output folder continues where it stopped;
+applying a photo twice leaves its tiles as they were, so a photo cut short by a stop is simply
+done again.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import morecantile
+import numpy as np
+from numba import njit
+from pyproj import CRS, Transformer
+from rasterio.warp import transform_bounds
+
+from aeromap.errors import InputError, PhotoError
+from aeromap.geodesy import site_crs
+from aeromap.ortho import Frame, PhotoCache, footprint, project_pixels, reduction_for
+from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
+from aeromap.poses import frames_from_tags, takeoff_height
+from aeromap.rasters import CogWriter, Grid, atomic_path
+from aeromap.terrain import Terrain
+from aeromap.tiles import (TILE, WEB_MERCATOR, decode, parent_from_children, tile_path, tile_res, write_tile,
+                           zoom_for)
+from aeromap.viewer import Layer, write_layers, write_viewer
+
+log = logging.getLogger(__name__)
+
+#: Levels of the pyramid below the top zoom (7: a tile of the lowest covers 128 × 128 top tiles).
+PYRAMID_LEVELS = 7
+#: Exact projections every this many tile pixels, bilinear in between (as the batch mosaic).
+LATTICE_STEP = 8
+LAYER = "ortho"
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """Options of ``aeromap live``."""
+
+    dem: Path | None = None             # terrain heights (any CRS); default: a level plane
+    ground_height: float | None = None  # that plane's height, for photos without relative altitude
+    zoom: int | None = None             # top zoom; default: the one nearest the first photo's GSD
+    feather_px: float = 12.0            # width of the blend across seams, tile pixels
+    poll_s: float = 0.2                 # how often the folder is looked at
+    ext: str = "png"
+    cache_mb: float = 400.0             # decoded tiles kept in memory
+
+
+@dataclass
+class Site:
+    """What the first photo fixes for the whole flight."""
+
+    crs: str
+    takeoff: float | None          # take-off height: camera heights are it + relative altitude
+    plane_height: float | None     # the level ground's height (without a DEM)
+    zoom: int
+
+    @property
+    def minzoom(self) -> int:
+        return max(0, self.zoom - PYRAMID_LEVELS)
+
+
+@dataclass
+class State:
+    """``live/state.json``: the site and the photos done (with their file's size and time)."""
+
+    site: Site | None = None
+    done: dict[str, dict] = field(default_factory=dict)
+    rejected: dict[str, dict] = field(default_factory=dict)
+    bounds: list[float] | None = None         # lon/lat of everything mapped so far
+    version: int = 0
+
+    @classmethod
+    def load(cls, path: Path) -> "State":
+        if not path.is_file():
+            return cls()
+        data = json.loads(path.read_text())
+        site = Site(**data["site"]) if data.get("site") else None
+        return cls(site, data["done"], data["rejected"], data.get("bounds"), data.get("version", 0))
+
+    def save(self, path: Path) -> None:
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps({**asdict(self), "site": asdict(self.site) if self.site else None}, indent=1))
+
+    def knows(self, path: Path, stamp: tuple[int, int]) -> bool:
+        """Whether this very file (same size and modification time) was done or rejected."""
+        entry = self.done.get(path.name) or self.rejected.get(path.name)
+        return entry is not None and tuple(entry["stamp"]) == stamp
+
+
+class TileStore:
+    """The tiles on disk (``OUT/ortho/{z}/{x}/{y}.png``), the top zoom's scores beside them
+    (``OUT/live/scores/{x}/{y}.npy``, float16), and the most recently used decoded in memory."""
+
+    def __init__(self, out: Path, ext: str, cache_mb: float):
+        self.folder = out / LAYER
+        self.scores = out / "live" / "scores"
+        self.ext = ext
+        self.budget = cache_mb * 1e6
+        self._cache: OrderedDict[tuple, np.ndarray | None] = OrderedDict()
+        self._writer = ThreadPoolExecutor(max_workers=2)    # PNG encoding releases the GIL
+        self._pending: list = []
+
+    def _cached(self, key: tuple, load: Callable[[], np.ndarray | None]) -> np.ndarray | None:
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        value = load()
+        self._remember(key, value)
+        return value
+
+    def _remember(self, key: tuple, value: np.ndarray | None) -> None:
+        self._cache[key] = value
+        self._cache.move_to_end(key)
+        while len(self._cache) * 4 * TILE * TILE > self.budget:
+            self._cache.popitem(last=False)
+
+    def rgba(self, z: int, x: int, y: int) -> np.ndarray | None:
+        """(4, 256, 256) RGBA, or None where there is no tile."""
+        return self._cached(("rgba", z, x, y), lambda: decode(tile_path(self.folder, z, x, y, self.ext)))
+
+    def score(self, x: int, y: int) -> np.ndarray:
+        """(256, 256) float32 score of a top-zoom tile (inf where nothing is mapped)."""
+        def load():
+            path = self.scores / str(x) / f"{y}.npy"
+            return np.load(path).astype(np.float32) if path.is_file() else np.full((TILE, TILE), np.inf, np.float32)
+        return self._cached(("score", x, y), load)
+
+    def put(self, tile: morecantile.Tile, rgba: np.ndarray, score: np.ndarray | None = None) -> None:
+        """Keep a tile (and a top-zoom tile's score) and start writing it; :meth:`flush` waits."""
+        self._remember(("rgba", tile.z, tile.x, tile.y), rgba)
+        if score is not None:
+            self._remember(("score", tile.x, tile.y), score)
+        self._pending.append(self._writer.submit(self._write, tile, rgba, score))
+
+    def _write(self, tile: morecantile.Tile, rgba: np.ndarray, score: np.ndarray | None) -> None:
+        if score is not None:
+            with atomic_path(self.scores / str(tile.x) / f"{tile.y}.npy") as tmp, open(tmp, "wb") as fh:
+                np.save(fh, score.astype(np.float16))
+        write_tile(self.folder, tile, rgba, self.ext, level=1)
+
+    def flush(self) -> None:
+        """Return when every tile put so far is on disk (raising the first write error)."""
+        pending, self._pending = self._pending, []
+        for future in pending:
+            future.result()
+
+    def close(self) -> None:
+        self._writer.shutdown()
+
+
+def tile_affine(tile: morecantile.Tile, to_site: Transformer) -> np.ndarray:
+    """``(e0, ec, er, n0, nc, nr)``: site-CRS position of the tile's pixel centre (row r, col c)
+    as ``e0 + c·ec + r·er``, ``n0 + c·nc + r·nr`` (exact at three corners; the projection's
+    curvature across one tile is far below a millimetre at the zooms of drone maps)."""
+    b = WEB_MERCATOR.xy_bounds(tile)
+    px = (b.right - b.left) / TILE
+    far = TILE - 1
+    x = b.left + px * np.array([0.5, far + 0.5, 0.5])
+    y = b.top - px * np.array([0.5, 0.5, far + 0.5])
+    e, n = to_site.transform(x, y)
+    return np.array([e[0], (e[1] - e[0]) / far, (e[2] - e[0]) / far, n[0], (n[1] - n[0]) / far, (n[2] - n[0]) / far])
+
+
+@njit(cache=True)
+def blend(rgba: np.ndarray, score: np.ndarray, new_rgb: np.ndarray, new_score: np.ndarray,
+          feather_tan: float) -> int:
+    """Add a photo's pixels ``new_rgb`` (256, 256, 3) with scores ``new_score`` (inf where the
+    photo does not see) to a tile ``rgba`` (4, 256, 256) and its ``score`` (256, 256), in place:
+    the lower score wins, mixed evenly where the two are equal and fading to the winner over
+    ``feather_tan`` (the two-photo case of the batch quick-mode mosaic's feathering). Returns
+    how many pixels changed."""
+    rows, cols = score.shape
+    changed = 0
+    for r in range(rows):
+        for c in range(cols):
+            s_new = new_score[r, c]
+            if not np.isfinite(s_new):
+                continue
+            s_old = score[r, c]
+            w = 1.0 if not np.isfinite(s_old) else min(max(0.5 + (s_old - s_new) / (2 * feather_tan), 0.0), 1.0)
+            if w <= 0.0:
+                continue
+            for b in range(3):
+                old = rgba[b, r, c] if rgba[3, r, c] else new_rgb[r, c, b]
+                rgba[b, r, c] = np.uint8(old + (new_rgb[r, c, b] - old) * w + 0.5)
+            rgba[3, r, c] = 255
+            score[r, c] = min(s_old, s_new)
+            changed += 1
+    return changed
+
+
+class LiveMap:
+    """A live map in the folder ``out``: add photos one at a time (or :meth:`watch` a folder)."""
+
+    def __init__(self, out, config: LiveConfig = LiveConfig()):
+        self.out = Path(out)
+        self.config = config
+        self.state_path = self.out / "live" / "state.json"
+        self.state = State.load(self.state_path)
+        self.store = TileStore(self.out, config.ext, config.cache_mb)
+        self._photos: list[Photo] = []          # the last photos, for the direction of travel
+        self._terrain: Terrain | None = None
+        self._cache = PhotoCache(budget_mb=0)
+
+    # ---------------------------------------------------------------------------- one photo
+
+    def add(self, path: Path) -> dict:
+        """Map one photo; returns what happened (``tiles``, ``seconds``, or ``rejected`` with the
+        reason). A photo that cannot be used is recorded and skipped, never fatal."""
+        start = time.perf_counter()
+        stamp = _stamp(path)
+        try:
+            frame = self._frame(read_photo(path))
+            image = self._cache.get(frame)
+            if image is None:
+                raise PhotoError(f"{path.name}: {self._cache.failed.pop(frame.name)}")
+            touched = self._render(frame, image)
+        except (PhotoError, InputError) as exc:
+            self.state.rejected[path.name] = {"stamp": stamp, "reason": str(exc)}
+            self.state.save(self.state_path)
+            log.warning("%s", exc)
+            return {"image": path.name, "rejected": str(exc)}
+        parents = self._refresh_parents(touched)
+        self.store.flush()
+        self.state.done[path.name] = {"stamp": stamp, "tiles": len(touched), "at": time.time()}
+        self.state.version += 1
+        self._publish()
+        self.state.save(self.state_path)
+        return {"image": path.name, "tiles": len(touched), "parents": parents,
+                "seconds": round(time.perf_counter() - start, 3)}
+
+    def _frame(self, photo: Photo) -> Frame:
+        """The photo placed by its tags; the first photo fixes the site."""
+        if not photo.has_gps:
+            raise PhotoError(f"{photo.name}: no GPS position")
+        if self.state.site is None:
+            self.state.site = self._site(photo)
+        site = self.state.site
+        recent = [p for p in self._photos[-1:] if p.name != photo.name] + [photo]
+        rejected: list = []
+        frames = frames_from_tags(recent, CRS.from_user_input(site.crs), site.takeoff, rejected)
+        if rejected:
+            raise PhotoError(rejected[0].reason)
+        self._photos = recent
+        return frames[-1]
+
+    def _site(self, photo: Photo) -> Site:
+        crs = site_crs([photo.lat], [photo.lon])
+        takeoff = takeoff_height([photo])
+        plane = self.config.ground_height if self.config.ground_height is not None else takeoff
+        if plane is None and self.config.dem is None:
+            raise InputError(f"{photo.name}: no relative altitude, so the ground height is unknown: "
+                             "give --dem FILE or --ground-height METRES")
+        epsg = f"EPSG:{crs.to_epsg()}"
+        frame = frames_from_tags([photo], crs, takeoff, [])[0]
+        ground = plane if plane is not None else float(np.nanmedian(self.terrain(epsg, frame, plane).heights))
+        gsd = (frame.pose.C[2] - ground) / frame.camera.fx
+        if gsd <= 0:
+            raise InputError(f"{photo.name}: the camera is not above the ground ({ground:.1f} m)")
+        zoom = self.config.zoom if self.config.zoom is not None else zoom_for(gsd, photo.lat)
+        return Site(epsg, takeoff, plane, zoom)
+
+    def terrain(self, crs: str, frame: Frame, plane: float | None) -> Terrain:
+        """The DEM in the site CRS, or the level plane at ``plane`` (read or made once)."""
+        if self._terrain is None:
+            self._terrain = (Terrain.from_dem(self.config.dem, crs) if self.config.dem is not None
+                             else Terrain.level(crs, plane, tuple(frame.pose.C[:2])))
+        return self._terrain
+
+    def _render(self, frame: Frame, image: np.ndarray) -> list[morecantile.Tile]:
+        """Blend the photo into the top-zoom tiles it sees; returns the tiles that changed."""
+        site = self.state.site
+        terrain = self.terrain(site.crs, frame, site.plane_height)
+        box = footprint(frame, *terrain.z_range)
+        lon_lat = transform_bounds(site.crs, "EPSG:4326", *box, densify_pts=5)
+        to_site = Transformer.from_crs("EPSG:3857", site.crs, always_xy=True)
+        lat = (lon_lat[1] + lon_lat[3]) / 2
+        res = tile_res(site.zoom, lat)
+        reduction = reduction_for(res, (frame.pose.C[2] - terrain.z_range[0]) / frame.camera.fx)
+        if reduction > 1:
+            image = cv2.resize(image, None, fx=1 / reduction, fy=1 / reduction, interpolation=cv2.INTER_AREA)
+        camera = frame.camera.scaled(image.shape[1] / frame.camera.width)
+        feather_tan = 2 * self.config.feather_px * res / max(frame.pose.C[2] - terrain.z_range[0], 1.0)
+        touched = []
+        for tile in WEB_MERCATOR.tiles(*lon_lat, zooms=[site.zoom]):
+            map_x, map_y, score = project_pixels(frame, tile_affine(tile, to_site), (TILE, TILE), terrain,
+                                                 camera, LATTICE_STEP)
+            if not np.isfinite(score).any():
+                continue
+            sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            old = self.store.rgba(tile.z, tile.x, tile.y)
+            rgba = np.zeros((4, TILE, TILE), np.uint8) if old is None else old.copy()
+            merged = self.store.score(tile.x, tile.y).copy()
+            if blend(rgba, merged, sampled, score, feather_tan):
+                self.store.put(tile, rgba, merged)
+                touched.append(tile)
+        self._grow(lon_lat)
+        return touched
+
+    def _refresh_parents(self, touched: list[morecantile.Tile]) -> int:
+        """Merge the parents of ``touched`` from their children, zoom by zoom down the pyramid."""
+        level, count = {(t.x, t.y) for t in touched}, 0
+        for z in range(self.state.site.zoom - 1, self.state.site.minzoom - 1, -1):
+            level = {(x // 2, y // 2) for x, y in level}
+            for x, y in level:
+                children = [self.store.rgba(z + 1, 2 * x + dx, 2 * y + dy) for dy in (0, 1) for dx in (0, 1)]
+                self.store.put(morecantile.Tile(x, y, z), parent_from_children(children))
+            count += len(level)
+        return count
+
+    def _grow(self, lon_lat: tuple[float, float, float, float]) -> None:
+        b = self.state.bounds
+        self.state.bounds = list(lon_lat) if b is None else [min(b[0], lon_lat[0]), min(b[1], lon_lat[1]),
+                                                             max(b[2], lon_lat[2]), max(b[3], lon_lat[3])]
+
+    def layers(self) -> list[Layer]:
+        site = self.state.site
+        return [Layer(LAYER, "Orthophoto (live)", site.minzoom, site.zoom, tuple(self.state.bounds),
+                      ext=self.config.ext)] if site and self.state.bounds else []
+
+    def _publish(self) -> None:
+        if not (self.out / "index.html").is_file():
+            write_viewer(self.out, self.layers(), title="aeromap live", live=True, version=self.state.version)
+        else:
+            write_layers(self.out, self.layers(), live=True, version=self.state.version)
+
+    # ------------------------------------------------------------------------------ watching
+
+    def watch(self, folder, stop: threading.Event | None = None, idle_exit_s: float | None = None,
+              on_photo: Callable[[dict], None] | None = None) -> None:
+        """Map each photo landing in ``folder`` until ``stop`` is set (or, with ``idle_exit_s``,
+        once nothing new has landed for that long)."""
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise InputError(f"{folder}: not a folder")
+        stop = stop or threading.Event()
+        idle_since = time.monotonic()
+        for path in _landed(folder, self.state, self.config.poll_s, stop):
+            if path is None:                     # a poll found nothing new
+                if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
+                    return
+                continue
+            result = self.add(path)
+            idle_since = time.monotonic()
+            if on_photo:
+                on_photo(result)
+
+    def export(self, path) -> Path:
+        """The top zoom's tiles as one RGBA COG in web mercator (e.g. ``orthophoto.tif``)."""
+        return tiles_to_cog(self.out / LAYER, self.state.site.zoom, path, self.config.ext)
+
+    def close(self) -> None:
+        self.store.close()
+
+
+def _stamp(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def _landed(folder: Path, state: State, poll_s: float, stop: threading.Event) -> Iterator[Path | None]:
+    """Photos in ``folder`` whose size and time did not change since the previous poll and that
+    are not done yet, oldest first; None after a poll that found none."""
+    last: dict[Path, tuple[int, int]] = {}
+    while not stop.is_set():
+        now: dict[Path, tuple[int, int]] = {}
+        for path in folder.iterdir():
+            if path.suffix.lower() in PHOTO_EXTENSIONS and not path.name.startswith("."):
+                try:
+                    now[path] = _stamp(path)
+                except FileNotFoundError:      # moved away meanwhile
+                    continue
+        ready = sorted((p for p, s in now.items() if last.get(p) == s and s[0] > 0 and not state.knows(p, s)),
+                       key=lambda p: (now[p][1], p.name))
+        last = now
+        for path in ready:
+            if stop.is_set():
+                return
+            yield path
+        if not ready:
+            yield None
+            stop.wait(poll_s)
+
+
+def tiles_to_cog(folder, zoom: int, path, ext: str = "png") -> Path:
+    """The tiles of one zoom under ``folder`` as an RGBA COG in EPSG:3857 (one tile in memory)."""
+    found = [(int(f.parent.name), int(f.stem)) for f in Path(folder).glob(f"{zoom}/*/*.{ext}")]
+    if not found:
+        raise InputError(f"{folder}: no tiles at zoom {zoom}")
+    xs, ys = [x for x, _ in found], [y for _, y in found]
+    x0, y0 = min(xs), min(ys)
+    corner = WEB_MERCATOR.xy_bounds(morecantile.Tile(x0, y0, zoom))
+    px = (corner.right - corner.left) / TILE
+    grid = Grid(CRS.from_epsg(3857), corner.left, corner.top, px,
+                ((max(ys) - y0 + 1) * TILE, (max(xs) - x0 + 1) * TILE))
+    from rasterio.windows import Window
+
+    with CogWriter(path, grid) as writer:
+        for x, y in found:
+            writer.write(Window((x - x0) * TILE, (y - y0) * TILE, TILE, TILE),
+                         decode(tile_path(folder, zoom, x, y, ext)))
+    return Path(path)
+
+
+@contextmanager
+def stop_on_interrupt() -> Iterator[threading.Event]:
+    """An event set by the first Ctrl-C (the photo being mapped is finished first); a second
+    Ctrl-C interrupts at once."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
