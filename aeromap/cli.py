@@ -393,6 +393,77 @@ def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, co
 
 
 @main.command()
+@click.argument("ortho", type=click.Path(path_type=Path))
+@click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@click.option("--dem", type=click.Path(path_type=Path), help="A DTM/DSM to add as a hillshade layer.")
+@click.option("--change", type=click.Path(path_type=Path), help="A change.tif of aeromap change to overlay.")
+@click.option("--format", "ext", type=click.Choice(["png", "webp"]), default="png", show_default=True)
+@click.option("--pmtiles", is_flag=True, help="Also pack each layer into one .pmtiles archive.")
+@click.option("--workers", type=int, help="Processes (default: all cores).")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@friendly_errors
+def tiles(ortho: Path, out: Path, dem, change, ext: str, pmtiles: bool, workers, quiet: bool) -> None:
+    """XYZ web-map tiles of ORTHO (and layers) in OUT, with an offline viewer, OUT/index.html.
+
+    \b
+    Example:  aeromap tiles map/orthophoto.tif -o web --dem map/dtm.tif --pmtiles
+    """
+    from aeromap.publish import publish
+
+    if not ortho.is_file():
+        raise click.ClickException(f"{ortho}: file not found")
+    with StageProgress(not quiet) as bars:
+        report = publish(ortho, out, dem, change, ext, pmtiles, workers, bars)
+    for layer, info in report.items():
+        if layer != "viewer":
+            click.echo(f"{layer}: {info['tiles_written']} tiles, zoom {info['minzoom']}-{info['maxzoom']}")
+    click.echo(f"viewer: {report['viewer']}")
+
+
+@main.command()
+@click.argument("watch_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
+@click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
+@click.option("--zoom", type=int, help="Top zoom of the tiles (default: the nearest to the photos' GSD).")
+@click.option("--idle-exit", type=float, help="Stop once no photo has landed for this many seconds.")
+@friendly_errors
+def live(watch_dir: Path, out: Path, dem, ground_height, zoom, idle_exit) -> None:
+    """Map each photo landing in WATCH_DIR into web tiles in OUT, as the drone flies.
+
+    \b
+    Open OUT/index.html: it follows the map as it grows. Ctrl-C stops after the photo being
+    mapped; running the same command again continues where it stopped.
+    Example:  aeromap live /media/sdcard/DCIM/100MEDIA -o live_map
+    """
+    from aeromap.live import LiveConfig, LiveMap, stop_on_interrupt
+
+    live_map = LiveMap(out, LiveConfig(dem=dem, ground_height=ground_height, zoom=zoom))
+    done = len(live_map.state.done)
+    click.echo(f"watching {watch_dir} (Ctrl-C to stop){f'; {done} photos already mapped' if done else ''}; "
+               f"viewer: {out / 'index.html'}")
+
+    def report(result: dict) -> None:
+        if "rejected" in result:
+            click.echo(f"  skipped {result['rejected']}")
+        else:
+            click.echo(f"  {result['image']}: {result['tiles']} tiles + {result['parents']} above "
+                       f"in {result['seconds']:.1f} s")
+
+    try:
+        with stop_on_interrupt() as stop:
+            live_map.watch(watch_dir, stop, idle_exit, report)
+    finally:
+        live_map.close()
+    mapped = len(live_map.state.done)
+    if mapped:
+        path = live_map.export(out / "orthophoto.tif")
+        click.echo(f"{mapped} photos mapped; viewer: {out / 'index.html'}; orthophoto: {path}")
+    else:
+        click.echo("no photo mapped yet")
+
+
+@main.command()
 @click.argument("out", type=click.Path(path_type=Path), default="aeromap-demo")
 @click.option("--seed", default=0, show_default=True)
 @friendly_errors
@@ -414,6 +485,11 @@ def demo(out: Path, seed: int) -> None:
     click.echo(f"reprojection RMS {report['reprojection_rms_px']:.2f} px; distance from the truth: "
                f"RMSE {offsets.rmse_m:.2f} m over {len(offsets.shifts)} blocks (GPS tags carry 1.5 m noise), "
                f"{offsets.relative_rmse_m * 100:.1f} cm once the datum is removed")
+    from aeromap.publish import publish
+
+    with StageProgress() as bars:
+        web = publish(out / "map" / "orthophoto.tif", out / "web", dem=out / "map" / "dtm.tif", progress=bars)
+    click.echo(f"web map: open {web['viewer']}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,11 +10,11 @@ the batch quick-mode mosaic. The parents of the touched tiles are then merged fr
 children up the pyramid, and ``layers.js`` gets a new version so that an open viewer fetches the
 visible tiles again without a reload.
 
-Everything needed to go on is on disk: the tiles, each top-zoom tile's per-pixel score (tan of
-the off-nadir angle it was taken at, ``live/scores``) and ``live/state.json`` (the site, the
-photos done and rejected). Restarting on the same output folder continues where it stopped;
-applying a photo twice leaves its tiles as they were, so a photo cut short by a stop is simply
-done again.
+Everything needed to go on is on disk: the tiles; for each top-zoom tile, its per-pixel score
+(tan of the off-nadir angle it was taken at) and the photos blended into it (``live/scores``);
+and ``live/state.json`` (the site, the photos done and rejected). Restarting on the same output
+folder continues where it stopped: a photo cut short by a stop is done again, skipping the tiles
+that already hold it.
 """
 
 from __future__ import annotations
@@ -115,8 +115,8 @@ class State:
 
 
 class TileStore:
-    """The tiles on disk (``OUT/ortho/{z}/{x}/{y}.png``), the top zoom's scores beside them
-    (``OUT/live/scores/{x}/{y}.npy``, float16), and the most recently used decoded in memory."""
+    """The tiles on disk (``OUT/ortho/{z}/{x}/{y}.png``), each top-zoom tile's scores and photos
+    beside them (``OUT/live/scores/{x}/{y}.npz``), and the most recently used decoded in memory."""
 
     def __init__(self, out: Path, ext: str, cache_mb: float):
         self.folder = out / LAYER
@@ -145,25 +145,31 @@ class TileStore:
         """(4, 256, 256) RGBA, or None where there is no tile."""
         return self._cached(("rgba", z, x, y), lambda: decode(tile_path(self.folder, z, x, y, self.ext)))
 
-    def score(self, x: int, y: int) -> np.ndarray:
-        """(256, 256) float32 score of a top-zoom tile (inf where nothing is mapped)."""
+    def top(self, x: int, y: int) -> tuple[np.ndarray, frozenset[str]]:
+        """A top-zoom tile's (256, 256) float32 score (inf where nothing is mapped) and the
+        photos already blended into it."""
         def load():
-            path = self.scores / str(x) / f"{y}.npy"
-            return np.load(path).astype(np.float32) if path.is_file() else np.full((TILE, TILE), np.inf, np.float32)
-        return self._cached(("score", x, y), load)
+            path = self.scores / str(x) / f"{y}.npz"
+            if not path.is_file():
+                return np.full((TILE, TILE), np.inf, np.float32), frozenset()
+            with np.load(path) as saved:
+                return saved["score"].astype(np.float32), frozenset(saved["photos"].tolist())
+        return self._cached(("top", x, y), load)
 
-    def put(self, tile: morecantile.Tile, rgba: np.ndarray, score: np.ndarray | None = None) -> None:
-        """Keep a tile (and a top-zoom tile's score) and start writing it; :meth:`flush` waits."""
+    def put(self, tile: morecantile.Tile, rgba: np.ndarray,
+            top: tuple[np.ndarray, frozenset[str]] | None = None) -> None:
+        """Keep a tile (and a top-zoom tile's score and photos) and start writing it;
+        :meth:`flush` waits."""
         self._remember(("rgba", tile.z, tile.x, tile.y), rgba)
-        if score is not None:
-            self._remember(("score", tile.x, tile.y), score)
-        self._pending.append(self._writer.submit(self._write, tile, rgba, score))
+        if top is not None:
+            self._remember(("top", tile.x, tile.y), top)
+        self._pending.append(self._writer.submit(self._write, tile, rgba, top))
 
-    def _write(self, tile: morecantile.Tile, rgba: np.ndarray, score: np.ndarray | None) -> None:
-        if score is not None:
-            with atomic_path(self.scores / str(tile.x) / f"{tile.y}.npy") as tmp, open(tmp, "wb") as fh:
-                np.save(fh, score.astype(np.float16))
+    def _write(self, tile: morecantile.Tile, rgba: np.ndarray, top: tuple | None) -> None:
         write_tile(self.folder, tile, rgba, self.ext, level=1)
+        if top is not None:                     # after the tile: a photo listed is in the tile
+            with atomic_path(self.scores / str(tile.x) / f"{tile.y}.npz") as tmp, open(tmp, "wb") as fh:
+                np.savez(fh, score=top[0].astype(np.float16), photos=np.array(sorted(top[1]), dtype=str))
 
     def flush(self) -> None:
         """Return when every tile put so far is on disk (raising the first write error)."""
@@ -315,11 +321,16 @@ class LiveMap:
             if not np.isfinite(score).any():
                 continue
             sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            old_score, applied = self.store.top(tile.x, tile.y)
+            if frame.name in applied:           # done before a stop cut the photo short
+                touched.append(tile)
+                continue
             old = self.store.rgba(tile.z, tile.x, tile.y)
             rgba = np.zeros((4, TILE, TILE), np.uint8) if old is None else old.copy()
-            merged = self.store.score(tile.x, tile.y).copy()
+            merged = old_score.copy()
             if blend(rgba, merged, sampled, score, feather_tan):
-                self.store.put(tile, rgba, merged)
+                merged = merged.astype(np.float16).astype(np.float32)     # as stored, for resumes
+                self.store.put(tile, rgba, (merged, applied | {frame.name}))
                 touched.append(tile)
         self._grow(lon_lat)
         return touched

@@ -1,0 +1,163 @@
+"""``aeromap live``: photo by photo into web tiles, equal to the batch quick-mode map, resumable."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from aeromap.cli import main
+from aeromap.live import LiveMap, State
+from aeromap.pipeline import MapConfig, Mode, run_map
+from aeromap.quality import measure_offsets
+from aeromap.tiles import decode, parent_from_children, tile_path
+
+
+def photos(survey: Path) -> list[Path]:
+    return sorted((survey / "images").glob("*.JPG"))
+
+
+def tiles_of(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "ortho").glob("*/*/*.png"))}
+
+
+@pytest.fixture(scope="module")
+def live_map(small_survey, tmp_path_factory) -> tuple[Path, LiveMap]:
+    """Every photo of the small survey added one by one, and the top zoom exported."""
+    out = tmp_path_factory.mktemp("live")
+    live = LiveMap(out)
+    results = [live.add(p) for p in photos(small_survey)]
+    assert all("tiles" in r for r in results), results
+    live.export(out / "orthophoto.tif")
+    live.close()
+    return out, live
+
+
+def test_live_map_equals_the_batch_quick_map(small_survey, live_map, tmp_path):
+    out, live = live_map
+    batch = run_map(small_survey / "images", tmp_path / "batch", MapConfig(Mode.QUICK))
+    offsets = measure_offsets(out / "orthophoto.tif", tmp_path / "batch" / "orthophoto.tif", res=batch["gsd_m"],
+                              block=128)
+    assert len(offsets.shifts) >= 20
+    assert offsets.rmse_m < 0.5 * batch["gsd_m"]
+    # and the batch map is itself far from exact (tag noise): the live map is not the truth either
+    truth = measure_offsets(out / "orthophoto.tif", small_survey / "truth" / "ortho.tif", res=batch["gsd_m"],
+                            block=128)
+    assert truth.rmse_m > 5 * offsets.rmse_m
+
+
+def test_parents_are_merged_from_their_children(live_map):
+    out, live = live_map
+    site = live.state.site
+    parents = sorted((out / "ortho" / str(site.zoom - 1)).glob("*/*.png"))
+    assert parents
+    for path in parents[:: max(1, len(parents) // 5)]:
+        x, y = int(path.parent.name), int(path.stem)
+        children = [decode(tile_path(out / "ortho", site.zoom, 2 * x + dx, 2 * y + dy))
+                    for dy in (0, 1) for dx in (0, 1)]
+        assert np.array_equal(decode(path), parent_from_children(children))
+    lowest = list((out / "ortho" / str(site.minzoom)).glob("*/*.png"))
+    assert 1 <= len(lowest) <= 4
+
+
+def test_viewer_and_state_follow_each_photo(small_survey, live_map):
+    out, live = live_map
+    state = json.loads((out / "live" / "state.json").read_text())
+    assert set(state["done"]) == {p.name for p in photos(small_survey)}
+    assert state["version"] == len(state["done"])
+    layers = (out / "layers.js").read_text()
+    assert '"version": %d' % state["version"] in layers and '"live": true' in layers
+    assert (out / "index.html").is_file() and (out / "viewer" / "viewer.js").is_file()
+
+
+def test_a_photo_added_twice_changes_nothing(small_survey, tmp_path):
+    live = LiveMap(tmp_path)
+    for p in photos(small_survey)[:2]:
+        live.add(p)
+    live.close()
+    before = tiles_of(tmp_path)
+    live = LiveMap(tmp_path)
+    live.add(photos(small_survey)[1])
+    live.close()
+    after = tiles_of(tmp_path)
+    assert before.keys() == after.keys()
+    for key in before:
+        assert np.array_equal(_pixels(before[key]), _pixels(after[key])), f"{key} changed"
+
+
+def _pixels(data: bytes) -> np.ndarray:
+    import cv2
+
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def test_restart_continues_where_it_stopped(small_survey, live_map, tmp_path):
+    out, _ = live_map
+    images = photos(small_survey)
+    first = LiveMap(tmp_path)
+    for p in images[:3]:
+        first.add(p)
+    first.close()                                           # stopped after three photos
+    second = LiveMap(tmp_path)
+    assert len(second.state.done) == 3
+    watch = tmp_path / "watch"
+    watch.mkdir()
+    for p in images:                                        # same size and time: the first three are known
+        shutil.copy2(p, watch / p.name)
+    done = []
+    second.watch(watch, idle_exit_s=0.5, on_photo=done.append)
+    second.close()
+    assert [r["image"] for r in done] == [p.name for p in images[3:]]
+    uninterrupted = tiles_of(out)
+    resumed = tiles_of(tmp_path)
+    assert uninterrupted.keys() == resumed.keys()
+    for key in uninterrupted:
+        assert np.array_equal(_pixels(uninterrupted[key]), _pixels(resumed[key])), f"{key} differs"
+
+
+def test_watch_waits_for_photos_to_land_and_skips_bad_ones(small_survey, tmp_path):
+    watch, out = tmp_path / "watch", tmp_path / "out"
+    watch.mkdir()
+    images = photos(small_survey)[:3]
+    results: list[dict] = []
+    live = LiveMap(out)
+    stop = threading.Event()
+    watcher = threading.Thread(target=live.watch, args=(watch, stop), kwargs={"on_photo": results.append})
+    watcher.start()
+    try:
+        for p in images:                                     # written slowly, as from a card
+            data = p.read_bytes()
+            with open(watch / p.name, "wb") as fh:
+                for i in range(0, len(data), len(data) // 4 + 1):
+                    fh.write(data[i:i + len(data) // 4 + 1])
+                    fh.flush()
+                    time.sleep(0.15)
+        (watch / "BROKEN.JPG").write_bytes(images[0].read_bytes()[:5000])
+        (watch / "notes.txt").write_text("not a photo")
+        deadline = time.time() + 60
+        while len(results) < 4 and time.time() < deadline:
+            time.sleep(0.1)
+    finally:
+        stop.set()
+        watcher.join()
+        live.close()
+    mapped = [r["image"] for r in results if "tiles" in r]
+    assert mapped == [p.name for p in images]                 # each once, whole
+    rejected = [r for r in results if "rejected" in r]
+    assert len(rejected) == 1 and "BROKEN.JPG" in rejected[0]["rejected"]
+    assert State.load(out / "live" / "state.json").rejected.keys() == {"BROKEN.JPG"}
+
+
+def test_live_command(small_survey, tmp_path):
+    result = CliRunner().invoke(main, ["live", str(small_survey / "images"), "-o", str(tmp_path / "out"),
+                                       "--idle-exit", "0.5"])
+    assert result.exit_code == 0, result.output
+    assert "8 photos mapped" in result.output and (tmp_path / "out" / "orthophoto.tif").is_file()
+    missing = CliRunner().invoke(main, ["live", str(tmp_path / "nowhere"), "-o", str(tmp_path / "o2")])
+    assert missing.exit_code == 1 and "not a folder" in missing.output
