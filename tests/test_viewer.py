@@ -295,3 +295,24 @@ def test_layer_switcher(tmp_path, open_viewer):
     assert viewer.tiles("change")
     assert 0 < written < len(viewer.tiles("change"))  # some requested tiles do not exist
     assert not viewer.errors
+
+
+def test_published_orthophoto_is_drawn(tmp_path, open_viewer):
+    """End to end: an orthophoto tiled by aeromap.publish shows in the page, and zooming in
+    fetches the next level's tiles."""
+    from aeromap.publish import publish
+    from test_tiles import cog as cog_fixture
+
+    ortho = cog_fixture.__wrapped__(type("Factory", (), {"mktemp": lambda self, name: tmp_path})())
+    publish(ortho, tmp_path / "web", workers=1)
+    viewer = open_viewer(tmp_path / "web" / "index.html")
+    zoom = viewer.page.evaluate("aeromapMap.getZoom()")
+    viewer.wait_tiles_loaded(zoom)
+    image = viewer.screenshot()
+    h, w = image.shape[:2]
+    centre = image[h // 4: 3 * h // 4, w // 4: 3 * w // 4].astype(float)
+    assert centre.std() > 15, "the map shows no texture"
+    viewer.page.evaluate("aeromapMap.setZoom(aeromapMap.getZoom() + 1)")
+    viewer.wait_tiles_loaded(zoom + 1)
+    assert {z for z, _, _ in viewer.tiles()} >= {zoom, zoom + 1}
+    assert not viewer.errors
