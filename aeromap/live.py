@@ -35,6 +35,7 @@ from pathlib import Path
 import cv2
 import morecantile
 import numpy as np
+import numba
 from numba import njit
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
@@ -315,25 +316,32 @@ class LiveMap:
         camera = frame.camera.scaled(image.shape[1] / frame.camera.width)
         feather_tan = 2 * self.config.feather_px * res / max(frame.pose.C[2] - terrain.z_range[0], 1.0)
         touched = []
-        for tile in WEB_MERCATOR.tiles(*lon_lat, zooms=[site.zoom]):
-            map_x, map_y, score = project_pixels(frame, tile_affine(tile, to_site), (TILE, TILE), terrain,
-                                                 camera, LATTICE_STEP)
-            if not np.isfinite(score).any():
-                continue
-            sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            old_score, applied = self.store.top(tile.x, tile.y)
-            if frame.name in applied:           # done before a stop cut the photo short
-                touched.append(tile)
-                continue
-            old = self.store.rgba(tile.z, tile.x, tile.y)
-            rgba = np.zeros((4, TILE, TILE), np.uint8) if old is None else old.copy()
-            merged = old_score.copy()
-            if blend(rgba, merged, sampled, score, feather_tan):
-                merged = merged.astype(np.float16).astype(np.float32)     # as stored, for resumes
-                self.store.put(tile, rgba, (merged, applied | {frame.name}))
-                touched.append(tile)
+        with _one_numba_thread():       # tiles are small; the cores go to the PNG encoders
+            for tile in WEB_MERCATOR.tiles(*lon_lat, zooms=[site.zoom]):
+                if self._blend_tile(tile, frame, image, camera, terrain, to_site, feather_tan):
+                    touched.append(tile)
         self._grow(lon_lat)
         return touched
+
+    def _blend_tile(self, tile: morecantile.Tile, frame: Frame, image: np.ndarray, camera, terrain: Terrain,
+                    to_site: Transformer, feather_tan: float) -> bool:
+        """Blend the photo into one top-zoom tile; whether the photo is (now) in it."""
+        map_x, map_y, score = project_pixels(frame, tile_affine(tile, to_site), (TILE, TILE), terrain,
+                                             camera, LATTICE_STEP)
+        if not np.isfinite(score).any():
+            return False
+        old_score, applied = self.store.top(tile.x, tile.y)
+        if frame.name in applied:           # done before a stop cut the photo short
+            return True
+        sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        old = self.store.rgba(tile.z, tile.x, tile.y)
+        rgba = np.zeros((4, TILE, TILE), np.uint8) if old is None else old.copy()
+        merged = old_score.copy()
+        if not blend(rgba, merged, sampled, score, feather_tan):
+            return False
+        merged = merged.astype(np.float16).astype(np.float32)     # as stored, for resumes
+        self.store.put(tile, rgba, (merged, applied | {frame.name}))
+        return True
 
     def _refresh_parents(self, touched: list[morecantile.Tile]) -> int:
         """Merge the parents of ``touched`` from their children, zoom by zoom down the pyramid."""
@@ -438,6 +446,16 @@ def tiles_to_cog(folder, zoom: int, path, ext: str = "png") -> Path:
             writer.write(Window((x - x0) * TILE, (y - y0) * TILE, TILE, TILE),
                          decode(tile_path(folder, zoom, x, y, ext)))
     return Path(path)
+
+
+@contextmanager
+def _one_numba_thread() -> Iterator[None]:
+    previous = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 @contextmanager

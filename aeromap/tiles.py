@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import imagecodecs
 import morecantile
 import numpy as np
 import rasterio
@@ -133,12 +134,14 @@ class TileRenderer:
 
 
 def encode(rgba: np.ndarray, ext: str = "png", level: int = 3) -> bytes:
-    """A (4, 256, 256) RGBA tile as PNG (lossless) or WebP (quality 90) bytes.
+    """A (4, 256, 256) RGBA tile as PNG (lossless, zlib ``level``) or WebP (quality 90) bytes.
 
-    PNG ``level`` 3: 2.7 × faster to write than the default 6, files about 10 % larger."""
-    bgra = cv2.cvtColor(np.ascontiguousarray(np.moveaxis(rgba, 0, 2)), cv2.COLOR_RGBA2BGRA)
-    params = [cv2.IMWRITE_PNG_COMPRESSION, level] if ext == "png" else [cv2.IMWRITE_WEBP_QUALITY, 90]
-    ok, data = cv2.imencode(f".{ext}", bgra, params)
+    PNG with the "up" filter throughout: as small as libpng's adaptive filters at level 1 and
+    40 % faster to write (imagecodecs); level 3 makes files ≈ 10 % smaller than level 1."""
+    hwc = np.ascontiguousarray(np.moveaxis(rgba, 0, 2))
+    if ext == "png":
+        return imagecodecs.png_encode(hwc, level=level, filter=imagecodecs.PNG.FILTER.UP)
+    ok, data = cv2.imencode(f".{ext}", cv2.cvtColor(hwc, cv2.COLOR_RGBA2BGRA), [cv2.IMWRITE_WEBP_QUALITY, 90])
     if not ok:
         raise InputError(f"OpenCV cannot encode .{ext} tiles")
     return data.tobytes()
