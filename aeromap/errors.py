@@ -13,6 +13,10 @@ class PhotoError(InputError):
     """One photo cannot be used; the message names the file and the reason."""
 
 
+class IncompletePhotoError(PhotoError):
+    """A photo file ends early: truncated, or still being written."""
+
+
 class GeoError(AeromapError):
     """A coordinate reference system or georeference is missing, wrong or incompatible."""
 

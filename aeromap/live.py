@@ -40,7 +40,7 @@ from numba import njit
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
-from aeromap.errors import InputError, PhotoError
+from aeromap.errors import IncompletePhotoError, InputError, PhotoError
 from aeromap.geodesy import site_crs
 from aeromap.ortho import Frame, PhotoCache, footprint, project_pixels, reduction_for
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
@@ -58,6 +58,8 @@ PYRAMID_LEVELS = 7
 #: Exact projections every this many tile pixels, bilinear in between (as the batch mosaic).
 LATTICE_STEP = 8
 LAYER = "ortho"
+#: A truncated photo written to less than this many seconds ago may still be being written.
+WRITE_PAUSE_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -249,11 +251,12 @@ class LiveMap:
             if image is None:
                 raise PhotoError(f"{path.name}: {self._cache.failed.pop(frame.name)}")
             touched = self._render(frame, image)
+        except IncompletePhotoError as exc:
+            if time.time() - stamp[1] / 1e9 < WRITE_PAUSE_S:     # paused mid-write: try again later
+                return {"image": path.name, "pending": str(exc)}
+            return self._reject(path, stamp, exc)
         except (PhotoError, InputError) as exc:
-            self.state.rejected[path.name] = {"stamp": stamp, "reason": str(exc)}
-            self.state.save(self.state_path)
-            log.warning("%s", exc)
-            return {"image": path.name, "rejected": str(exc)}
+            return self._reject(path, stamp, exc)
         parents = self._refresh_parents(touched)
         self.store.flush()
         self.state.done[path.name] = {"stamp": stamp, "tiles": len(touched), "at": time.time()}
@@ -262,6 +265,13 @@ class LiveMap:
         self.state.save(self.state_path)
         return {"image": path.name, "tiles": len(touched), "parents": parents,
                 "seconds": round(time.perf_counter() - start, 3)}
+
+    def _reject(self, path: Path, stamp: tuple[int, int], exc: Exception) -> dict:
+        """Record a photo that cannot be used (it is tried again only if the file changes)."""
+        self.state.rejected[path.name] = {"stamp": stamp, "reason": str(exc)}
+        self.state.save(self.state_path)
+        log.warning("%s", exc)
+        return {"image": path.name, "rejected": str(exc)}
 
     def _frame(self, photo: Photo) -> Frame:
         """The photo placed by its tags; the first photo fixes the site."""
@@ -387,6 +397,8 @@ class LiveMap:
                     return
                 continue
             result = self.add(path)
+            if "pending" in result:              # still being written: seen again next poll
+                continue
             idle_since = time.monotonic()
             if on_photo:
                 on_photo(result)
@@ -425,7 +437,7 @@ def _landed(folder: Path, state: State, poll_s: float, stop: threading.Event) ->
             yield path
         if not ready:
             yield None
-            stop.wait(poll_s)
+        stop.wait(poll_s)
 
 
 def tiles_to_cog(folder, zoom: int, path, ext: str = "png") -> Path:

@@ -29,7 +29,7 @@ from typing import Any
 from PIL import Image, UnidentifiedImageError
 
 from aeromap.camera import Camera
-from aeromap.errors import InputError, PhotoError
+from aeromap.errors import InputError, IncompletePhotoError, PhotoError
 
 log = logging.getLogger(__name__)
 
@@ -309,7 +309,7 @@ def _read_photo(path: Path) -> Photo:
         raise _fail(path, f"corrupt {kind} header ({exc})") from exc
     with img:
         if kind == "JPEG" and b"\xff\xd9" not in tail:
-            raise _fail(path, "truncated JPEG (no end-of-image marker)")
+            raise IncompletePhotoError(f"{path.name}: truncated JPEG (no end-of-image marker)")
         exif = _exif_tags(img)
         xmp_bytes = head if kind == "JPEG" else _tiff_metadata_bytes(img)
         if kind == "TIFF":
