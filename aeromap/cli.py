@@ -426,9 +426,11 @@ def tiles(ortho: Path, out: Path, dem, change, ext: str, pmtiles: bool, workers,
 @click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
 @click.option("--zoom", type=int, help="Top zoom of the tiles (default: the nearest to the photos' GSD).")
+@click.option("--refine", is_flag=True, help="Move each photo onto the ones mapped before it (tile seams "
+                                           "agree; the map then departs from the tags' placement).")
 @click.option("--idle-exit", type=float, help="Stop once no photo has landed for this many seconds.")
 @friendly_errors
-def live(watch_dir: Path, out: Path, dem, ground_height, zoom, idle_exit) -> None:
+def live(watch_dir: Path, out: Path, dem, ground_height, zoom, refine: bool, idle_exit) -> None:
     """Map each photo landing in WATCH_DIR into web tiles in OUT, as the drone flies.
 
     \b
@@ -436,9 +438,11 @@ def live(watch_dir: Path, out: Path, dem, ground_height, zoom, idle_exit) -> Non
     mapped; running the same command again continues where it stopped.
     Example:  aeromap live /media/sdcard/DCIM/100MEDIA -o live_map
     """
+    import numpy as np
+
     from aeromap.live import LiveConfig, LiveMap, stop_on_interrupt
 
-    live_map = LiveMap(out, LiveConfig(dem=dem, ground_height=ground_height, zoom=zoom))
+    live_map = LiveMap(out, LiveConfig(dem=dem, ground_height=ground_height, zoom=zoom, refine=refine))
     done = len(live_map.state.done)
     click.echo(f"watching {watch_dir} (Ctrl-C to stop){f'; {done} photos already mapped' if done else ''}; "
                f"viewer: {out / 'index.html'}")
@@ -447,8 +451,9 @@ def live(watch_dir: Path, out: Path, dem, ground_height, zoom, idle_exit) -> Non
         if "rejected" in result:
             click.echo(f"  skipped {result['rejected']}")
         else:
+            moved = f", moved {np.hypot(*result['shift_m']):.2f} m" if "shift_m" in result else ""
             click.echo(f"  {result['image']}: {result['tiles']} tiles + {result['parents']} above "
-                       f"in {result['seconds']:.1f} s")
+                       f"in {result['seconds']:.1f} s{moved}")
 
     try:
         with stop_on_interrupt() as stop:

@@ -40,6 +40,7 @@ from numba import njit
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
+from aeromap.align import SlidingWindow
 from aeromap.errors import IncompletePhotoError, InputError, PhotoError
 from aeromap.geodesy import site_crs
 from aeromap.ortho import Frame, PhotoCache, footprint, project_pixels, reduction_for
@@ -73,6 +74,7 @@ class LiveConfig:
     poll_s: float = 0.2                 # how often the folder is looked at
     ext: str = "png"
     cache_mb: float = 400.0             # decoded tiles kept in memory
+    refine: bool = False                # shift each photo onto its neighbours (aeromap.align)
 
 
 @dataclass
@@ -237,6 +239,7 @@ class LiveMap:
         self._photos: list[Photo] = []          # the last photos, for the direction of travel
         self._terrain: Terrain | None = None
         self._cache = PhotoCache(budget_mb=0)
+        self._window = SlidingWindow()             # after a restart it starts empty
 
     # ---------------------------------------------------------------------------- one photo
 
@@ -250,6 +253,9 @@ class LiveMap:
             image = self._cache.get(frame)
             if image is None:
                 raise PhotoError(f"{path.name}: {self._cache.failed.pop(frame.name)}")
+            aligned = {}
+            if self.config.refine:
+                frame, aligned = self._refine(frame, image)
             touched = self._render(frame, image)
         except IncompletePhotoError as exc:
             if time.time() - stamp[1] / 1e9 < WRITE_PAUSE_S:     # paused mid-write: try again later
@@ -259,12 +265,18 @@ class LiveMap:
             return self._reject(path, stamp, exc)
         parents = self._refresh_parents(touched)
         self.store.flush()
-        self.state.done[path.name] = {"stamp": stamp, "tiles": len(touched), "at": time.time()}
+        self.state.done[path.name] = {"stamp": stamp, "tiles": len(touched), "at": time.time(), **aligned}
         self.state.version += 1
         self._publish()
         self.state.save(self.state_path)
-        return {"image": path.name, "tiles": len(touched), "parents": parents,
+        return {"image": path.name, "tiles": len(touched), "parents": parents, **aligned,
                 "seconds": round(time.perf_counter() - start, 3)}
+
+    def _refine(self, frame: Frame, image: np.ndarray) -> tuple[Frame, dict]:
+        """The frame shifted onto the photos mapped just before it (see :mod:`aeromap.align`)."""
+        terrain = self.terrain(self.state.site.crs, frame, self.state.site.plane_height)
+        gsd = (frame.pose.C[2] - terrain.z_range[0]) / frame.camera.fx
+        return self._window.align(frame, image, terrain, gsd)
 
     def _reject(self, path: Path, stamp: tuple[int, int], exc: Exception) -> dict:
         """Record a photo that cannot be used (it is tried again only if the file changes)."""

@@ -9,6 +9,10 @@ zoom and the pyramid above) are on disk. Then it compares the live map's top zoo
     python benchmarks/live.py                      # renders the survey into /tmp/aeromap-live-bench
     python benchmarks/live.py --survey DIR         # reuse a rendered survey (DIR/images)
 
+Both a plain live map and one with ``--refine`` (each photo moved onto the ones before it) are
+flown; where the survey has its truth, each map's internal consistency is measured on bare ground
+against the true orthophoto once one overall similarity is removed.
+
 Targets (issue 5): median latency ≤ 2 s per photo; live map within 3 GSD of the batch map.
 """
 
@@ -23,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aeromap.live import LiveMap
+from aeromap.live import LiveConfig, LiveMap
 from aeromap.pipeline import MapConfig, Mode, run_map
-from aeromap.quality import measure_offsets
+from aeromap.quality import bare_ground, measure_offsets
 from aeromap.simulate import SurveySpec, simulate
 
 SURVEY = SurveySpec(seed=5, image_width=4000, image_height=3000, lines=3, photos_per_line=8, altitude=80.0)
@@ -43,12 +47,12 @@ def land(src: Path, dest: Path, chunks: int = 4, pause_s: float = 0.05) -> float
     return time.time()
 
 
-def run_live(images: list[Path], root: Path, interval_s: float) -> tuple[list[float], list[dict], float]:
+def run_live(images: list[Path], root: Path, interval_s: float, refine: bool) -> tuple[list[float], list[dict], float]:
     """Latencies (s) per photo, the live map's results, and the wall time of the whole flight."""
     watch, out = root / "watch", root / "live"
     shutil.rmtree(root, ignore_errors=True)
     watch.mkdir(parents=True)
-    live = LiveMap(out)
+    live = LiveMap(out, LiveConfig(refine=refine))
     done: dict[str, float] = {}
     results: list[dict] = []
 
@@ -91,32 +95,47 @@ def main() -> None:
         simulate(survey, SURVEY)
     images = sorted((survey / "images").glob("*.JPG"))
 
-    latencies, results, wall = run_live(images, args.work / "run", args.interval)
     t0 = time.perf_counter()
     batch = run_map(survey / "images", args.work / "batch", MapConfig(Mode.QUICK))
     batch_s = time.perf_counter() - t0
     gsd = batch["gsd_m"]
-    offsets = measure_offsets(args.work / "run" / "live" / "orthophoto.tif", args.work / "batch" / "orthophoto.tif",
-                              res=gsd)
-    mapped = [r for r in results if "tiles" in r]
-    figures = {
-        "photos": len(images), "mapped": len(mapped), "interval_s": args.interval,
-        "latency_median_s": float(np.median(latencies)), "latency_p90_s": float(np.percentile(latencies, 90)),
-        "latency_max_s": float(np.max(latencies)),
-        "processing_median_s": float(np.median([r["seconds"] for r in mapped])),
-        "tiles_per_photo_median": float(np.median([r["tiles"] + r["parents"] for r in mapped])),
-        "flight_wall_s": wall, "batch_quick_s": batch_s,
-        "live_vs_batch_rmse_gsd": offsets.rmse_m / gsd,
-        "live_vs_batch_median_shift_gsd": float(np.hypot(*offsets.median_m)) / gsd,
-        "blocks_compared": len(offsets.shifts), "gsd_m": gsd,
-    }
+    truth = survey / "truth"
+    ground = bare_ground(truth / "dsm.tif", truth / "dtm.tif") if (truth / "dsm.tif").is_file() else None
+    figures = {"photos": len(images), "interval_s": args.interval, "gsd_m": gsd, "batch_quick_s": batch_s}
+    if ground:
+        figures["batch_vs_truth_relative_rmse_m"] = measure_offsets(
+            args.work / "batch" / "orthophoto.tif", truth / "ortho.tif", res=gsd, select=ground).relative_rmse_m
+    for refine in (False, True):
+        name = "live_refined" if refine else "live"
+        latencies, results, wall = run_live(images, args.work / name, args.interval, refine)
+        live_map = args.work / name / "live" / "orthophoto.tif"
+        offsets = measure_offsets(live_map, args.work / "batch" / "orthophoto.tif", res=gsd)
+        mapped = [r for r in results if "tiles" in r]
+        figures[name] = {
+            "mapped": len(mapped), "latency_median_s": float(np.median(latencies)),
+            "latency_p90_s": float(np.percentile(latencies, 90)), "latency_max_s": float(np.max(latencies)),
+            "processing_median_s": float(np.median([r["seconds"] for r in mapped])),
+            "tiles_per_photo_median": float(np.median([r["tiles"] + r["parents"] for r in mapped])),
+            "flight_wall_s": wall, "vs_batch_rmse_gsd": offsets.rmse_m / gsd,
+            "vs_batch_median_shift_gsd": float(np.hypot(*offsets.median_m)) / gsd,
+            "blocks_compared": len(offsets.shifts),
+        }
+        if ground:
+            figures[name]["vs_truth_relative_rmse_m"] = measure_offsets(
+                live_map, truth / "ortho.tif", res=gsd, select=ground).relative_rmse_m
     print(json.dumps(figures, indent=1))
-    print(f"median latency {figures['latency_median_s']:.2f} s (target ≤ 2 s): "
-          f"{'met' if figures['latency_median_s'] <= 2 else 'NOT met'}")
-    print(f"live vs batch quick map: RMSE {figures['live_vs_batch_rmse_gsd']:.2f} GSD (target ≤ 3): "
-          f"{'met' if figures['live_vs_batch_rmse_gsd'] <= 3 else 'NOT met'}")
+    live = figures["live"]
+    print(f"median latency {live['latency_median_s']:.2f} s (target ≤ 2 s): "
+          f"{'met' if live['latency_median_s'] <= 2 else 'NOT met'}; with --refine "
+          f"{figures['live_refined']['latency_median_s']:.2f} s")
+    print(f"live vs batch quick map: RMSE {live['vs_batch_rmse_gsd']:.2f} GSD (target ≤ 3): "
+          f"{'met' if live['vs_batch_rmse_gsd'] <= 3 else 'NOT met'}")
     print(f"batch quick map of all {len(images)} photos: {batch_s:.1f} s = {batch_s / len(images):.2f} s per photo; "
-          f"live: {figures['processing_median_s']:.2f} s per photo while flying")
+          f"live: {live['processing_median_s']:.2f} s per photo while flying")
+    if ground:
+        print(f"internal consistency (bare ground vs truth, one similarity removed): batch quick "
+              f"{figures['batch_vs_truth_relative_rmse_m']:.2f} m, live {live['vs_truth_relative_rmse_m']:.2f} m, "
+              f"live --refine {figures['live_refined']['vs_truth_relative_rmse_m']:.2f} m")
 
 
 if __name__ == "__main__":
