@@ -219,8 +219,9 @@ def blend(rgba: np.ndarray, score: np.ndarray, new_rgb: np.ndarray, new_score: n
             if w <= 0.0:
                 continue
             for b in range(3):
-                old = rgba[b, r, c] if rgba[3, r, c] else new_rgb[r, c, b]
-                rgba[b, r, c] = np.uint8(old + (new_rgb[r, c, b] - old) * w + 0.5)
+                new = np.float32(new_rgb[r, c, b])
+                old = np.float32(rgba[b, r, c]) if rgba[3, r, c] else new
+                rgba[b, r, c] = np.uint8(old + (new - old) * w + 0.5)
             rgba[3, r, c] = 255
             score[r, c] = min(s_old, s_new)
             changed += 1

@@ -3,11 +3,14 @@
     python docs/figures.py ortho OUT.jpg ORTHO.tif [REFERENCE.tif]   # overview, or side by side
     python docs/figures.py crop OUT.jpg ORTHO.tif COL ROW [WIDTH HEIGHT]   # full resolution
     python docs/figures.py digits OUT.jpg POLARITY IMAGE...   # readings drawn on the images
+    python docs/figures.py viewer OUT.jpg INDEX.html [ZOOM_IN]    # the web viewer in Chromium
+    python docs/figures.py live OUT.jpg PHOTOS_DIR N...           # the live map after N photos
 """
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -71,6 +74,61 @@ def digits(out: str, polarity: str, *images: str) -> None:
     cv2.imwrite(out, np.vstack(rows), [cv2.IMWRITE_JPEG_QUALITY, 88])
 
 
+def _screenshot(page, index, zoom_in: int = 0, bounds: list[float] | None = None) -> np.ndarray:
+    """The page at ``index`` once its tiles are drawn (framed on lon/lat ``bounds`` if given),
+    as a BGR image."""
+    page.goto(Path(index).resolve().as_uri())
+    page.wait_for_function("window.aeromapMap !== undefined")
+    if bounds:
+        w, s, e, n = bounds
+        page.evaluate(f"aeromapMap.fitBounds([[{s}, {w}], [{n}, {e}]])")
+    if zoom_in:
+        page.evaluate(f"aeromapMap.setZoom(aeromapMap.getZoom() + {zoom_in})")
+    page.wait_for_timeout(1500)
+    return cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+
+
+def _browser():
+    from playwright.sync_api import sync_playwright
+
+    playwright = sync_playwright().start()
+    browser = playwright.chromium.launch(executable_path="/usr/bin/chromium")
+    return playwright, browser.new_page(viewport={"width": 960, "height": 640})
+
+
+def viewer(out: str, index: str, zoom_in: str = "0") -> None:
+    playwright, page = _browser()
+    cv2.imwrite(out, _screenshot(page, index, int(zoom_in)), [cv2.IMWRITE_JPEG_QUALITY, 88])
+    playwright.stop()
+
+
+def live(out: str, photos: str, *counts: str) -> None:
+    """Fly ``aeromap live`` over the photos (in a temporary folder), keep a copy of the web map
+    after each of the given numbers of photos, and show the copies side by side, all framed on
+    the final map."""
+    import shutil
+    import tempfile
+
+    from aeromap.live import LiveMap
+
+    with tempfile.TemporaryDirectory() as tmp:
+        live_map = LiveMap(Path(tmp) / "map")
+        for i, photo in enumerate(sorted(Path(photos).glob("*.JPG")), start=1):
+            live_map.add(photo)
+            if str(i) in counts:
+                shutil.copytree(Path(tmp) / "map", Path(tmp) / str(i), ignore=shutil.ignore_patterns("live"))
+        live_map.close()
+        playwright, page = _browser()
+        shots = []
+        for count in counts:
+            shot = _screenshot(page, Path(tmp) / count / "index.html", bounds=live_map.state.bounds)
+            shot = cv2.resize(shot, (480, 320), interpolation=cv2.INTER_AREA)
+            cv2.putText(shot, f"{count} photos", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 2)
+            shots.append(shot)
+        playwright.stop()
+    cv2.imwrite(out, np.hstack(shots), [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+
 if __name__ == "__main__":
-    commands = {"ortho": main, "crop": crop, "digits": digits}
+    commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live}
     commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -73,6 +73,8 @@ def test_demo_runs_and_reports_its_distance_from_the_truth(runner, tmp_path):
     assert result.exit_code == 0, result.output
     assert "distance from the truth: RMSE" in result.stdout
     assert (tmp_path / "demo" / "map" / "orthophoto.tif").exists()
+    assert "web map: open" in result.stdout and (tmp_path / "demo" / "web" / "index.html").exists()
+    assert any((tmp_path / "demo" / "web" / "hillshade").glob("*/*/*.png"))
 
 
 def test_a_dem_that_misses_the_photos_or_lacks_a_crs(runner, small_survey, tmp_path):

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rasterio
+from rasterio.enums import Resampling
+from rasterio.vrt import WarpedVRT
 from click.testing import CliRunner
 
 from aeromap.cli import main
@@ -46,6 +49,15 @@ def test_live_map_equals_the_batch_quick_map(small_survey, live_map, tmp_path):
                               block=128)
     assert len(offsets.shifts) >= 20
     assert offsets.rmse_m < 0.5 * batch["gsd_m"]
+    # pixel by pixel too: the same photos blended the same way (the seams' feathering differs a little)
+    with rasterio.open(out / "orthophoto.tif") as live_src, rasterio.open(tmp_path / "batch" / "orthophoto.tif") as src:
+        with WarpedVRT(src, crs=live_src.crs, transform=live_src.transform, width=live_src.width,
+                       height=live_src.height, resampling=Resampling.bilinear) as vrt:
+            batch_rgba, live_rgba = vrt.read().astype(int), live_src.read().astype(int)
+    both = (batch_rgba[3] == 255) & (live_rgba[3] == 255)
+    assert both.sum() > 500_000
+    difference = np.abs(batch_rgba[:3] - live_rgba[:3]).max(axis=0)[both]
+    assert np.median(difference) <= 3 and np.percentile(difference, 99) <= 40
     # and the batch map is itself far from exact (tag noise): the live map is not the truth either
     truth = measure_offsets(out / "orthophoto.tif", small_survey / "truth" / "ortho.tif", res=batch["gsd_m"],
                             block=128)
