@@ -10,7 +10,10 @@ blocks are too few. The similarity is then applied to the pose: the camera centr
 raised, its attitude turned about the vertical, which moves the footprint exactly so over level
 ground.
 
-Photos already mapped are not moved again; only the newest is adjusted against the window.
+Photos already mapped are not moved again; only the newest is adjusted against the window, so
+errors can add up along the flight (nothing pulls the chain back to the tags). The terrain must be
+right: over a level plane standing in for ground with relief, the neighbours' parallax is taken
+for misplacement (``benchmarks/live.py`` measures both cases).
 """
 
 from __future__ import annotations

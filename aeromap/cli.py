@@ -426,8 +426,9 @@ def tiles(ortho: Path, out: Path, dem, change, ext: str, pmtiles: bool, workers,
 @click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
 @click.option("--zoom", type=int, help="Top zoom of the tiles (default: the nearest to the photos' GSD).")
-@click.option("--refine", is_flag=True, help="Move each photo onto the ones mapped before it (tile seams "
-                                           "agree; the map then departs from the tags' placement).")
+@click.option("--refine", is_flag=True, help="Move each photo onto the ones mapped before it, so seams agree "
+                                           "(the map then departs from the tags' placement). Give --dem with it: "
+                                           "over a level plane, the relief's parallax misleads it.")
 @click.option("--idle-exit", type=float, help="Stop once no photo has landed for this many seconds.")
 @friendly_errors
 def live(watch_dir: Path, out: Path, dem, ground_height, zoom, refine: bool, idle_exit) -> None:

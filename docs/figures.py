@@ -78,7 +78,7 @@ def _screenshot(page, index, zoom_in: int = 0, bounds: list[float] | None = None
     """The page at ``index`` once its tiles are drawn (framed on lon/lat ``bounds`` if given),
     as a BGR image."""
     page.goto(Path(index).resolve().as_uri())
-    page.wait_for_function("window.aeromapMap !== undefined")
+    page.wait_for_function("window.aeromapMap !== undefined && window.aeromapVersion !== undefined")
     if bounds:
         w, s, e, n = bounds
         page.evaluate(f"aeromapMap.fitBounds([[{s}, {w}], [{n}, {e}]])")
@@ -88,12 +88,12 @@ def _screenshot(page, index, zoom_in: int = 0, bounds: list[float] | None = None
     return cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
 
 
-def _browser():
+def _browser(width: int = 960, height: int = 640):
     from playwright.sync_api import sync_playwright
 
     playwright = sync_playwright().start()
     browser = playwright.chromium.launch(executable_path="/usr/bin/chromium")
-    return playwright, browser.new_page(viewport={"width": 960, "height": 640})
+    return playwright, browser.new_page(viewport={"width": width, "height": height})
 
 
 def viewer(out: str, index: str, zoom_in: str = "0") -> None:
@@ -118,12 +118,11 @@ def live(out: str, photos: str, *counts: str) -> None:
             if str(i) in counts:
                 shutil.copytree(Path(tmp) / "map", Path(tmp) / str(i), ignore=shutil.ignore_patterns("live"))
         live_map.close()
-        playwright, page = _browser()
+        playwright, page = _browser(360, 480)
         shots = []
         for count in counts:
             shot = _screenshot(page, Path(tmp) / count / "index.html", bounds=live_map.state.bounds)
-            shot = cv2.resize(shot, (480, 320), interpolation=cv2.INTER_AREA)
-            cv2.putText(shot, f"{count} photos", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 2)
+            cv2.putText(shot, f"{count} photos", (50, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 2)
             shots.append(shot)
         playwright.stop()
     cv2.imwrite(out, np.hstack(shots), [cv2.IMWRITE_JPEG_QUALITY, 88])
