@@ -24,9 +24,7 @@ import logging
 import signal
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,7 +33,6 @@ import cv2
 import morecantile
 import numpy as np
 import numba
-from numba import njit
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
@@ -45,10 +42,10 @@ from aeromap.geodesy import site_crs
 from aeromap.ortho import Frame, PhotoCache, footprint, project_pixels, reduction_for
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
 from aeromap.poses import frames_from_tags, takeoff_height
-from aeromap.rasters import CogWriter, Grid, atomic_path
+from aeromap.rasters import atomic_path
 from aeromap.terrain import Terrain
-from aeromap.tiles import (TILE, WEB_MERCATOR, decode, parent_from_children, tile_path, tile_res, write_tile,
-                           zoom_for)
+from aeromap.tiles import TILE, WEB_MERCATOR, parent_from_children, tile_res, tiles_to_cog, zoom_for
+from aeromap.tilestore import LAYER, TileStore, blend, tile_affine
 from aeromap.viewer import Layer, write_layers, write_viewer
 
 log = logging.getLogger(__name__)
@@ -57,7 +54,6 @@ log = logging.getLogger(__name__)
 PYRAMID_LEVELS = 7
 #: Exact projections every this many tile pixels, bilinear in between (as the batch mosaic).
 LATTICE_STEP = 8
-LAYER = "ortho"
 #: A truncated photo written to less than this many seconds ago may still be being written.
 WRITE_PAUSE_S = 5.0
 
@@ -116,115 +112,6 @@ class State:
         """Whether this very file (same size and modification time) was done or rejected."""
         entry = self.done.get(path.name) or self.rejected.get(path.name)
         return entry is not None and tuple(entry["stamp"]) == stamp
-
-
-class TileStore:
-    """The tiles on disk (``OUT/ortho/{z}/{x}/{y}.png``), each top-zoom tile's scores and photos
-    beside them (``OUT/live/scores/{x}/{y}.npz``), and the most recently used decoded in memory."""
-
-    def __init__(self, out: Path, ext: str, cache_mb: float):
-        self.folder = out / LAYER
-        self.scores = out / "live" / "scores"
-        self.ext = ext
-        self.budget = cache_mb * 1e6
-        self._cache: OrderedDict[tuple, np.ndarray | None] = OrderedDict()
-        self._writer = ThreadPoolExecutor(max_workers=2)    # PNG encoding releases the GIL
-        self._pending: list = []
-
-    def _cached(self, key: tuple, load: Callable[[], np.ndarray | None]) -> np.ndarray | None:
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        value = load()
-        self._remember(key, value)
-        return value
-
-    def _remember(self, key: tuple, value: np.ndarray | None) -> None:
-        self._cache[key] = value
-        self._cache.move_to_end(key)
-        while len(self._cache) * 4 * TILE * TILE > self.budget:
-            self._cache.popitem(last=False)
-
-    def rgba(self, z: int, x: int, y: int) -> np.ndarray | None:
-        """(4, 256, 256) RGBA, or None where there is no tile."""
-        return self._cached(("rgba", z, x, y), lambda: decode(tile_path(self.folder, z, x, y, self.ext)))
-
-    def top(self, x: int, y: int) -> tuple[np.ndarray, frozenset[str]]:
-        """A top-zoom tile's (256, 256) float32 score (inf where nothing is mapped) and the
-        photos already blended into it."""
-        def load():
-            path = self.scores / str(x) / f"{y}.npz"
-            if not path.is_file():
-                return np.full((TILE, TILE), np.inf, np.float32), frozenset()
-            with np.load(path) as saved:
-                return saved["score"].astype(np.float32), frozenset(saved["photos"].tolist())
-        return self._cached(("top", x, y), load)
-
-    def put(self, tile: morecantile.Tile, rgba: np.ndarray,
-            top: tuple[np.ndarray, frozenset[str]] | None = None) -> None:
-        """Keep a tile (and a top-zoom tile's score and photos) and start writing it;
-        :meth:`flush` waits."""
-        self._remember(("rgba", tile.z, tile.x, tile.y), rgba)
-        if top is not None:
-            self._remember(("top", tile.x, tile.y), top)
-        self._pending.append(self._writer.submit(self._write, tile, rgba, top))
-
-    def _write(self, tile: morecantile.Tile, rgba: np.ndarray, top: tuple | None) -> None:
-        write_tile(self.folder, tile, rgba, self.ext, level=1)
-        if top is not None:                     # after the tile: a photo listed is in the tile
-            with atomic_path(self.scores / str(tile.x) / f"{tile.y}.npz") as tmp, open(tmp, "wb") as fh:
-                np.savez(fh, score=top[0].astype(np.float16), photos=np.array(sorted(top[1]), dtype=str))
-
-    def flush(self) -> None:
-        """Return when every tile put so far is on disk (raising the first write error)."""
-        pending, self._pending = self._pending, []
-        for future in pending:
-            future.result()
-
-    def close(self) -> None:
-        self._writer.shutdown()
-
-
-def tile_affine(tile: morecantile.Tile, to_site: Transformer) -> np.ndarray:
-    """``(e0, ec, er, n0, nc, nr)``: site-CRS position of the tile's pixel centre (row r, col c)
-    as ``e0 + c·ec + r·er``, ``n0 + c·nc + r·nr`` (exact at three corners; the projection's
-    curvature across one tile is far below a millimetre at the zooms of drone maps)."""
-    b = WEB_MERCATOR.xy_bounds(tile)
-    px = (b.right - b.left) / TILE
-    far = TILE - 1
-    x = b.left + px * np.array([0.5, far + 0.5, 0.5])
-    y = b.top - px * np.array([0.5, 0.5, far + 0.5])
-    e, n = to_site.transform(x, y)
-    return np.array([e[0], (e[1] - e[0]) / far, (e[2] - e[0]) / far, n[0], (n[1] - n[0]) / far, (n[2] - n[0]) / far])
-
-
-@njit(cache=True)
-def blend(rgba: np.ndarray, score: np.ndarray, new_rgb: np.ndarray, new_score: np.ndarray,
-          feather_tan: float) -> int:
-    """Add a photo's pixels ``new_rgb`` (256, 256, 3) with scores ``new_score`` (inf where the
-    photo does not see) to a tile ``rgba`` (4, 256, 256) and its ``score`` (256, 256), in place:
-    the lower score wins, mixed evenly where the two are equal and fading to the winner over
-    ``feather_tan`` (the two-photo case of the batch quick-mode mosaic's feathering). Returns
-    how many pixels changed."""
-    rows, cols = score.shape
-    changed = 0
-    for r in range(rows):
-        for c in range(cols):
-            s_new = new_score[r, c]
-            if not np.isfinite(s_new):
-                continue
-            s_old = score[r, c]
-            w = 1.0 if not np.isfinite(s_old) else min(max(0.5 + (s_old - s_new) / (2 * feather_tan), 0.0), 1.0)
-            if w <= 0.0:
-                continue
-            for b in range(3):
-                new = np.float32(new_rgb[r, c, b])
-                old = np.float32(rgba[b, r, c]) if rgba[3, r, c] else new
-                rgba[b, r, c] = np.uint8(old + (new - old) * w + 0.5)
-            rgba[3, r, c] = 255
-            score[r, c] = min(s_old, s_new)
-            changed += 1
-    return changed
 
 
 class LiveMap:
@@ -450,26 +337,6 @@ def _landed(folder: Path, state: State, poll_s: float, stop: threading.Event) ->
         if not ready:
             yield None
         stop.wait(poll_s)
-
-
-def tiles_to_cog(folder, zoom: int, path, ext: str = "png") -> Path:
-    """The tiles of one zoom under ``folder`` as an RGBA COG in EPSG:3857 (one tile in memory)."""
-    found = [(int(f.parent.name), int(f.stem)) for f in Path(folder).glob(f"{zoom}/*/*.{ext}")]
-    if not found:
-        raise InputError(f"{folder}: no tiles at zoom {zoom}")
-    xs, ys = [x for x, _ in found], [y for _, y in found]
-    x0, y0 = min(xs), min(ys)
-    corner = WEB_MERCATOR.xy_bounds(morecantile.Tile(x0, y0, zoom))
-    px = (corner.right - corner.left) / TILE
-    grid = Grid(CRS.from_epsg(3857), corner.left, corner.top, px,
-                ((max(ys) - y0 + 1) * TILE, (max(xs) - x0 + 1) * TILE))
-    from rasterio.windows import Window
-
-    with CogWriter(path, grid) as writer:
-        for x, y in found:
-            writer.write(Window((x - x0) * TILE, (y - y0) * TILE, TILE, TILE),
-                         decode(tile_path(folder, zoom, x, y, ext)))
-    return Path(path)
 
 
 @contextmanager

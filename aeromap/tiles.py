@@ -24,13 +24,15 @@ import imagecodecs
 import morecantile
 import numpy as np
 import rasterio
+from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from rasterio.transform import from_bounds
 from rasterio.warp import reproject, transform_bounds
+from rasterio.windows import Window
 
 from aeromap.errors import InputError
 from aeromap.execute import make_executor
-from aeromap.rasters import atomic_path
+from aeromap.rasters import CogWriter, Grid, atomic_path
 
 TILE = 256
 WEB_MERCATOR = morecantile.tms.get("WebMercatorQuad")
@@ -263,3 +265,21 @@ def write_pmtiles(folder, path, tileset: TileSet, ext: str = "png") -> int:
             writer.write_tile(tile_id, file.read_bytes())
         writer.finalize(header, {"name": Path(path).stem, "format": ext})
     return len(found)
+
+
+def tiles_to_cog(folder, zoom: int, path, ext: str = "png") -> Path:
+    """The tiles of one zoom under ``folder`` as an RGBA COG in EPSG:3857 (one tile in memory)."""
+    found = [(int(f.parent.name), int(f.stem)) for f in Path(folder).glob(f"{zoom}/*/*.{ext}")]
+    if not found:
+        raise InputError(f"{folder}: no tiles at zoom {zoom}")
+    xs, ys = [x for x, _ in found], [y for _, y in found]
+    x0, y0 = min(xs), min(ys)
+    corner = WEB_MERCATOR.xy_bounds(morecantile.Tile(x0, y0, zoom))
+    px = (corner.right - corner.left) / TILE
+    grid = Grid(CRS.from_epsg(3857), corner.left, corner.top, px,
+                ((max(ys) - y0 + 1) * TILE, (max(xs) - x0 + 1) * TILE))
+    with CogWriter(path, grid) as writer:
+        for x, y in found:
+            writer.write(Window((x - x0) * TILE, (y - y0) * TILE, TILE, TILE),
+                         decode(tile_path(folder, zoom, x, y, ext)))
+    return Path(path)

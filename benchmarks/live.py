@@ -9,9 +9,10 @@ zoom and the pyramid above) are on disk. Then it compares the live map's top zoo
     python benchmarks/live.py                      # renders the survey into /tmp/aeromap-live-bench
     python benchmarks/live.py --survey DIR         # reuse a rendered survey (DIR/images)
 
-Both a plain live map and one with ``--refine`` (each photo moved onto the ones before it) are
-flown; where the survey has its truth, each map's internal consistency is measured on bare ground
-against the true orthophoto once one overall similarity is removed.
+A plain live map and one with ``--refine`` (each photo moved onto the ones before it) are flown
+over the level plane at the take-off height, and, where the survey has its truth, both again over
+the true DTM (``--dem``); each map is then measured on bare ground against the true orthophoto
+once one overall similarity is removed.
 
 Targets (issue 5): median latency ≤ 2 s per photo; live map within 3 GSD of the batch map.
 """
@@ -47,12 +48,12 @@ def land(src: Path, dest: Path, chunks: int = 4, pause_s: float = 0.05) -> float
     return time.time()
 
 
-def run_live(images: list[Path], root: Path, interval_s: float, refine: bool) -> tuple[list[float], list[dict], float]:
+def run_live(images: list[Path], root: Path, interval_s: float, config: LiveConfig) -> tuple[list[float], list[dict], float]:
     """Latencies (s) per photo, the live map's results, and the wall time of the whole flight."""
     watch, out = root / "watch", root / "live"
     shutil.rmtree(root, ignore_errors=True)
     watch.mkdir(parents=True)
-    live = LiveMap(out, LiveConfig(refine=refine))
+    live = LiveMap(out, config)
     done: dict[str, float] = {}
     results: list[dict] = []
 
@@ -105,9 +106,12 @@ def main() -> None:
     if ground:
         figures["batch_vs_truth_relative_rmse_m"] = measure_offsets(
             args.work / "batch" / "orthophoto.tif", truth / "ortho.tif", res=gsd, select=ground).relative_rmse_m
-    for refine in (False, True):
-        name = "live_refined" if refine else "live"
-        latencies, results, wall = run_live(images, args.work / name, args.interval, refine)
+    flights = {"live": LiveConfig(), "live_refined": LiveConfig(refine=True)}
+    if (truth / "dtm.tif").is_file():        # the same over the true terrain
+        flights.update(live_dem=LiveConfig(dem=truth / "dtm.tif"),
+                       live_refined_dem=LiveConfig(dem=truth / "dtm.tif", refine=True))
+    for name, config in flights.items():
+        latencies, results, wall = run_live(images, args.work / name, args.interval, config)
         live_map = args.work / name / "live" / "orthophoto.tif"
         offsets = measure_offsets(live_map, args.work / "batch" / "orthophoto.tif", res=gsd)
         mapped = [r for r in results if "tiles" in r]
@@ -133,9 +137,9 @@ def main() -> None:
     print(f"batch quick map of all {len(images)} photos: {batch_s:.1f} s = {batch_s / len(images):.2f} s per photo; "
           f"live: {live['processing_median_s']:.2f} s per photo while flying")
     if ground:
-        print(f"internal consistency (bare ground vs truth, one similarity removed): batch quick "
-              f"{figures['batch_vs_truth_relative_rmse_m']:.2f} m, live {live['vs_truth_relative_rmse_m']:.2f} m, "
-              f"live --refine {figures['live_refined']['vs_truth_relative_rmse_m']:.2f} m")
+        print(f"bare ground vs truth once one similarity is removed: batch quick "
+              f"{figures['batch_vs_truth_relative_rmse_m']:.2f} m; " + ", ".join(
+                  f"{name} {figures[name]['vs_truth_relative_rmse_m']:.2f} m" for name in flights))
 
 
 if __name__ == "__main__":

@@ -300,6 +300,8 @@ def test_layer_switcher(tmp_path, open_viewer):
 def test_published_orthophoto_is_drawn(tmp_path, open_viewer):
     """End to end: an orthophoto tiled by aeromap.publish shows in the page, and zooming in
     fetches the next level's tiles."""
+    import rasterio
+
     from aeromap.publish import publish
     from test_tiles import cog as cog_fixture
 
@@ -308,10 +310,22 @@ def test_published_orthophoto_is_drawn(tmp_path, open_viewer):
     viewer = open_viewer(tmp_path / "web" / "index.html")
     zoom = viewer.page.evaluate("aeromapMap.getZoom()")
     viewer.wait_tiles_loaded(zoom)
-    image = viewer.screenshot()
+    background = np.array([0xd4, 0xd4, 0xd4])    # viewer.css
+    image, deadline = viewer.screenshot(), time.monotonic() + 5
+    while time.monotonic() < deadline:            # until the tiles have faded in
+        time.sleep(0.3)
+        previous, image = image, viewer.screenshot()
+        if np.array_equal(previous, image):
+            break
     h, w = image.shape[:2]
-    centre = image[h // 4: 3 * h // 4, w // 4: 3 * w // 4].astype(float)
-    assert centre.std() > 15, "the map shows no texture"
+    centre = image[h // 4: 3 * h // 4, w // 4: 3 * w // 4].astype(int)
+    drawn = np.abs(centre - background).max(axis=2) > 12
+    assert drawn.mean() > 0.6, "the orthophoto is not drawn at the centre of the map"
+    with rasterio.open(ortho) as src:
+        rgba = src.read(out_shape=(4, 150, 180))
+    expected = rgba[:3, rgba[3] == 255].mean(axis=1)
+    assert np.abs(centre[drawn].mean(axis=0) - expected).max() < 20, "not the orthophoto's colours"
+    assert centre[drawn].std(axis=0).mean() > 4, "the map shows no texture"
     viewer.page.evaluate("aeromapMap.setZoom(aeromapMap.getZoom() + 1)")
     viewer.wait_tiles_loaded(zoom + 1)
     assert {z for z, _, _ in viewer.tiles()} >= {zoom, zoom + 1}
