@@ -5,10 +5,9 @@ attitude) move, turn and scale each photo's footprint on the ground, so neighbou
 the seams. Here every photo gets a coarse orthophoto (``COARSE_GSD`` × its GSD, grey) over the
 terrain. Where it overlaps the photos of the window (the last ``WINDOW`` mapped, as they were
 mapped), blocks of ``BLOCK`` pixels are phase-correlated; the block centres and their offsets give
-a similarity (shift, turn, scale) fitted robustly by OpenCV (RANSAC), or a shift alone when the
-blocks are too few. The similarity is then applied to the pose: the camera centre moved and
-raised, its attitude turned about the vertical, which moves the footprint exactly so over level
-ground.
+a turn and a shift, least squares over the blocks OpenCV's RANSAC keeps, or a shift alone when
+the blocks are too few. They are then applied to the pose: the camera centre moved, its attitude
+turned about the vertical, which moves the footprint exactly so over level ground.
 
 Photos already mapped are not moved again; only the newest is adjusted against the window, so
 errors can add up along the flight (nothing pulls the chain back to the tags). The terrain must be
@@ -121,8 +120,7 @@ def fit_rigid(centres: np.ndarray, moves: np.ndarray, res: float) -> np.ndarray 
             keep = inliers.ravel().astype(bool)
             m = _procrustes(src[keep], dst[keep])
             m[:, 2] += origin - m[:, :2] @ origin           # back to world coordinates
-    turn = np.degrees(np.arctan2(m[1, 0], m[0, 0]))
-    return m if abs(turn) < MAX_TURN_DEG and np.hypot(*m[:, 2]) < 1e6 else None
+    return m if abs(np.degrees(np.arctan2(m[1, 0], m[0, 0]))) < MAX_TURN_DEG else None
 
 
 def _procrustes(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -155,23 +153,21 @@ class SlidingWindow:
 
     def align(self, frame: Frame, image: np.ndarray, terrain: Terrain, gsd: float) -> tuple[Frame, dict]:
         """The photo moved onto its neighbours, and what was done (``shift_m`` at the photo's
-        centre, ``turn_deg``, ``scale``, ``blocks``). The photo joins the window where it lands."""
+        centre, ``turn_deg``, ``blocks``). The photo joins the window where it lands."""
         res = self.res = self.res or round(COARSE_GSD * gsd, 3)
         new = coarse_ortho(frame, image, terrain, res)
         neighbours = sorted(self.window, key=lambda p: -_overlap(new.grid, p.grid))[:NEIGHBOURS]
         pairs = [pair for old in neighbours for pair in block_offsets(new, old)]
         centres = np.array([c for c, _ in pairs]).reshape(-1, 2)
         m = fit_rigid(centres, np.array([d for _, d in pairs]).reshape(-1, 2), res)
-        done = {"shift_m": [0.0, 0.0], "turn_deg": 0.0, "scale": 1.0, "blocks": len(pairs)}
+        done = {"shift_m": [0.0, 0.0], "turn_deg": 0.0, "blocks": len(pairs)}
         if m is not None:
-            ground = float(np.nanmedian(terrain.heights))
-            frame = moved(frame, m, ground)
-            new = coarse_ortho(frame, image, terrain, res)
-            centre = new.grid.bounds
-            middle = np.array([(centre[0] + centre[2]) / 2, (centre[1] + centre[3]) / 2])
+            w, s, e, n = new.grid.bounds
+            middle = np.array([(w + e) / 2, (s + n) / 2])
             done.update(shift_m=(m[:, :2] @ middle + m[:, 2] - middle).round(3).tolist(),
-                        turn_deg=round(float(np.degrees(np.arctan2(m[1, 0], m[0, 0]))), 3),
-                        scale=round(float(np.hypot(m[0, 0], m[1, 0])), 4))
+                        turn_deg=round(float(np.degrees(np.arctan2(m[1, 0], m[0, 0]))), 3))
+            frame = moved(frame, m, float(np.nanmedian(terrain.heights)))
+            new = coarse_ortho(frame, image, terrain, res)
         self.window.append(new)
         return frame, done
 

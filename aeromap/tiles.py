@@ -65,7 +65,7 @@ def tile_res(zoom: int, lat: float) -> float:
     return EQUATOR * math.cos(math.radians(lat)) / (TILE * 2 ** zoom)
 
 
-def tileset_of(path, minzoom: int | None = None, maxzoom: int | None = None) -> TileSet:
+def tileset_of(path) -> TileSet:
     """The zooms of a raster: from its pixel size down to the zoom where it fits in one tile."""
     with rasterio.open(path) as src:
         if src.crs is None:
@@ -74,9 +74,9 @@ def tileset_of(path, minzoom: int | None = None, maxzoom: int | None = None) -> 
         lat = (s + n) / 2
         res = _ground_res(src)
         extent = max(src.width * res, src.height * res)
-    top = zoom_for(res, lat) if maxzoom is None else maxzoom
+    top = zoom_for(res, lat)
     low = max(0, min(top, int(math.floor(math.log2(EQUATOR * math.cos(math.radians(lat)) / extent)))))
-    return TileSet(low if minzoom is None else min(minzoom, top), top, (w, s, e, n))
+    return TileSet(low, top, (w, s, e, n))
 
 
 def _ground_res(src) -> float:
@@ -127,11 +127,6 @@ class TileRenderer:
                   dst_crs=WEB_MERCATOR.crs.to_epsg(), resampling=Resampling.bilinear,
                   dst_alpha=4, **alpha)
         return out
-
-    def close(self) -> None:
-        for ds in self._levels.values():
-            ds.close()
-        self._levels.clear()
 
 
 def encode(rgba: np.ndarray, ext: str = "png", level: int = 3) -> bytes:
@@ -196,11 +191,13 @@ def parent_from_children(children: list[np.ndarray | None]) -> np.ndarray:
 def _render_chunk(task: tuple[str, str, str, list[tuple[int, int, int]]]) -> int:
     """Worker: render and write a chunk of tiles of one raster; returns how many have data."""
     path, folder, ext, tiles = task
-    renderer = _RENDERERS.get(path) or _RENDERERS.setdefault(path, TileRenderer(path))
+    if path not in _RENDERERS:
+        _RENDERERS[path] = TileRenderer(path)
+    renderer = _RENDERERS[path]
     return sum(write_tile(folder, t, renderer.render(t), ext) for t in (morecantile.Tile(*xyz) for xyz in tiles))
 
 
-_RENDERERS: dict[str, TileRenderer] = {}
+_RENDERERS: dict[str, TileRenderer] = {}     # per worker process: each raster opened once
 
 
 def _chunks(tileset: TileSet) -> Iterator[list[tuple[int, int, int]]]:
