@@ -173,3 +173,26 @@ def test_live_command(small_survey, tmp_path):
     assert "8 photos mapped" in result.output and (tmp_path / "out" / "orthophoto.tif").is_file()
     missing = CliRunner().invoke(main, ["live", str(tmp_path / "nowhere"), "-o", str(tmp_path / "o2")])
     assert missing.exit_code == 1 and "not a folder" in missing.output
+
+
+def test_ctrl_c_stops_after_the_photo_being_mapped(small_survey, tmp_path):
+    import os
+    import signal
+
+    from aeromap.live import stop_on_interrupt
+
+    live = LiveMap(tmp_path / "out")
+    results: list[dict] = []
+
+    def interrupt_after_first(result: dict) -> None:
+        results.append(result)
+        if len(results) == 1:
+            os.kill(os.getpid(), signal.SIGINT)            # as Ctrl-C would, mid-flight
+
+    with stop_on_interrupt() as stop:
+        live.watch(small_survey / "images", stop, on_photo=interrupt_after_first)
+    live.close()
+    assert len(results) == 1 and "tiles" in results[0]
+    state = State.load(tmp_path / "out" / "live" / "state.json")
+    assert list(state.done) == [results[0]["image"]]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
