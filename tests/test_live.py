@@ -189,10 +189,11 @@ def test_ctrl_c_stops_after_the_photo_being_mapped(small_survey, tmp_path):
         if len(results) == 1:
             os.kill(os.getpid(), signal.SIGINT)            # as Ctrl-C would, mid-flight
 
+    before = signal.getsignal(signal.SIGINT)
     with stop_on_interrupt() as stop:
         live.watch(small_survey / "images", stop, on_photo=interrupt_after_first)
     live.close()
     assert len(results) == 1 and "tiles" in results[0]
     state = State.load(tmp_path / "out" / "live" / "state.json")
     assert list(state.done) == [results[0]["image"]]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) == before
