@@ -121,6 +121,16 @@ class Viewer:
                 break
             time.sleep(0.1)
         assert np.all(np.abs(centre - rgb) <= 10), f"map centre is {centre.tolist()}, expected {list(rgb)}"
+        return self.settled(image)
+
+    def settled(self, image: np.ndarray, timeout: float = 5.0) -> np.ndarray:
+        """Screenshots until two in a row are the same (every tile faded in); the last one."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            time.sleep(0.3)
+            previous, image = image, self.screenshot()
+            if np.array_equal(previous, image):
+                break
         return image
 
 
@@ -311,12 +321,7 @@ def test_published_orthophoto_is_drawn(tmp_path, open_viewer):
     zoom = viewer.page.evaluate("aeromapMap.getZoom()")
     viewer.wait_tiles_loaded(zoom)
     background = np.array([0xd4, 0xd4, 0xd4])    # viewer.css
-    image, deadline = viewer.screenshot(), time.monotonic() + 5
-    while time.monotonic() < deadline:            # until the tiles have faded in
-        time.sleep(0.3)
-        previous, image = image, viewer.screenshot()
-        if np.array_equal(previous, image):
-            break
+    image = viewer.settled(viewer.screenshot())
     h, w = image.shape[:2]
     centre = image[h // 4: 3 * h // 4, w // 4: 3 * w // 4].astype(int)
     drawn = np.abs(centre - background).max(axis=2) > 12
