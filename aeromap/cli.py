@@ -152,17 +152,26 @@ def sort_command(src: Path, dest: Path, plots: Path | None, gap_s: float, move: 
 @click.option("--lines", default=3, show_default=True, help="Flight lines.")
 @click.option("--photos-per-line", default=10, show_default=True)
 @click.option("--altitude", default=60.0, show_default=True, help="Flight height above take-off, m.")
+@click.option("--buildings", default=14, show_default=True, help="How many buildings.")
+@click.option("--building-height", nargs=2, type=float, default=(4.0, 10.0), show_default=True,
+              help="Their heights are drawn between MIN and MAX metres (e.g. 15 30 for a town).")
 @friendly_errors
-def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: float) -> None:
+def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: float, buildings: int,
+             building_height: tuple[float, float]) -> None:
     """Render a synthetic survey with exact truth into OUT (images/ and truth/).
 
     \b
-    Example:  aeromap simulate sim/ --seed 3 && aeromap map sim/images -o sim/map
+    Examples:  aeromap simulate sim/ --seed 3 && aeromap map sim/images -o sim/map
+               aeromap simulate town/ --building-height 15 30 &&
+               aeromap map town/images -o town/map --mode true --dsm town/truth/dsm.tif
     """
     from aeromap.simulate import SurveySpec
     from aeromap.simulate import simulate as run
 
-    spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude)
+    if not 0 <= building_height[0] <= building_height[1] < altitude:
+        raise click.BadParameter("need 0 ≤ MIN ≤ MAX < the flight altitude", param_hint="--building-height")
+    spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude,
+                      buildings=buildings, building_height=building_height)
     with StageProgress() as bars:
         summary = run(out, spec, progress=lambda i, n: bars("render", i, n))
     click.echo(f"{summary['photos']} photos in {out / 'images'}, truth in {out / 'truth'}")
@@ -196,13 +205,16 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
 @main.command("map")
 @click.argument("photos_dir", type=click.Path(path_type=Path))
 @click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
-@click.option("--mode", type=click.Choice(["full", "quick", "fast"]), default="full", show_default=True,
+@click.option("--mode", type=click.Choice(["full", "quick", "fast", "true"]), default="full", show_default=True,
               help="full: tie points, bundle adjustment with GPS priors, fitted DTM, seamless blend; "
-                   "quick (= fast): poses from the photos' GPS/IMU tags over a DEM or a level plane.")
+                   "quick (= fast): poses from the photos' GPS/IMU tags over a DEM or a level plane; "
+                   "true: a true orthophoto over a DSM, each pixel from a photo that sees it.")
 @click.option("--resolution", type=float, help="Output pixel size in metres (default: the photos' GSD).")
 @click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
+@click.option("--dsm", type=click.Path(path_type=Path),
+              help="Surface heights for --mode true (GeoTIFF, any CRS; default: matched from the photos).")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
-@click.option("--cameras", type=click.Path(path_type=Path), help="Poses and cameras from a cameras.json.")
+@click.option("--cameras", type=click.Path(path_type=Path), help="Poses and cameras from a cameras.json, or ODM/OpenSfM's reconstruction.json.")
 @click.option("--resume", is_flag=True, help="Keep the stages a previous run into OUT finished.")
 @click.option("--scheduler", help="Where per-photo work runs: local (a process pool, the default), "
                                   "serial, dask, or a Dask scheduler address (tcp://host:8786).")
@@ -210,13 +222,15 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
                                           "(default: a local pool on all cores).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @friendly_errors
-def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, ground_height, cameras,
+def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, ground_height, cameras,
                 resume: bool, scheduler, workers, quiet: bool) -> None:
     """Map the photos in PHOTOS_DIR into an orthophoto in OUT.
 
     \b
-    Writes orthophoto.tif (COG, RGBA), dtm.tif, cameras.json and report.json.
+    Writes orthophoto.tif (COG, RGBA), dtm.tif, cameras.json and report.json
+    (and dsm.tif in true mode; the report says how much of the ground the DSM hid).
     Examples:  aeromap map flight1/ -o flight1_map --resolution 0.05
+               aeromap map town/ -o town_true --mode true          (DSM matched from the photos)
                aeromap map flight1/ -o flight1_map --resume       (after a stop)
                aeromap map flight1/ -o flight1_map --scheduler tcp://10.0.0.5:8786
     """
@@ -224,7 +238,7 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, ground_
 
     if workers is not None and scheduler is None:
         scheduler = "dask"
-    config = MapConfig(Mode(mode), resolution, dem, ground_height, cameras, resume=resume,
+    config = MapConfig(Mode(mode), resolution, dem, dsm, ground_height, cameras, resume=resume,
                        scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:
         report = run_map(photos_dir, out, config, bars)
@@ -238,6 +252,10 @@ def _summarise(report: dict, out: Path) -> None:
     click.echo(f"photos: {report['photos_used']} used of {report['photos_total']}")
     for item in report["photos_rejected"]:
         click.echo(f"  rejected {item['image']}: {item['reason']}")
+    if "occlusion" in report:
+        occ = report["occlusion"]
+        click.echo(f"occlusion: {occ['occluded_area_m2']:.1f} m² hidden from some photos; "
+                   f"{occ['unseen_area_m2']:.1f} m² in {occ['unseen_regions']} places seen by none (left no-data)")
 
 
 @main.command()

@@ -38,11 +38,13 @@ import numpy as np
 import rasterio
 from numba import njit
 from rasterio.windows import Window
+from skimage import measure
 
 from aeromap.execute import SerialExecutor
 from aeromap.ortho import GDAL_CACHE_MB, Frame, PhotoCache, project_grid, reduction_for, seen_bounds
 from aeromap.rasters import CogWriter, Grid
 from aeromap.terrain import Terrain
+from aeromap.visibility import HeightPyramid, hidden
 
 #: OpenCV's 5 × 5 chamfer distance is at least this fraction of the Euclidean distance.
 CHAMFER_MIN_RATIO = 0.982
@@ -435,16 +437,18 @@ class BlendConfig:
 
 @dataclass
 class _Scene:
-    """The photos that see the terrain, their :func:`~aeromap.ortho.seen_bounds` and gains (n, 3)."""
+    """The photos that see the terrain, their :func:`~aeromap.ortho.seen_bounds` and gains (n, 3);
+    in true-ortho mode the max-height pyramid of the terrain (a DSM) for the blind spots."""
 
     frames: list[Frame]
     boxes: list[tuple]
     gains: np.ndarray
+    occlusion: HeightPyramid | None = None
 
 
 def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
                    config: BlendConfig = BlendConfig(), progress: Callable[[int, int], None] | None = None,
-                   cache_mb: float = 1500.0, executor=None) -> dict:
+                   cache_mb: float = 1500.0, executor=None, occlusion: bool = False) -> dict:
     """Write the seamless mosaic of ``frames`` on ``grid`` as an RGBA COG at ``path``.
 
     Gains are solved once on a coarse grid; then every output window, padded by
@@ -453,10 +457,16 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     ``executor`` (:mod:`aeromap.execute`; default: in this process) and are written here as they
     arrive. Memory is bounded by the windows in flight and the photo caches, whatever the
     mosaic's size.
+
+    With ``occlusion`` (true orthophoto: ``terrain`` is a DSM) each photo is valid only where
+    the DSM does not hide the surface from it (:func:`aeromap.visibility.hidden`), so seams keep
+    clear of blind spots and a pixel no photo sees stays no-data; the report's ``occlusion``
+    says how much was hidden and how much no photo sees (:func:`occlusion_report`).
     """
     seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
     unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
-    scene = _Scene([f for f, _ in seen], [b for _, b in seen], np.ones((len(seen), 3)))
+    scene = _Scene([f for f, _ in seen], [b for _, b in seen], np.ones((len(seen), 3)),
+                   HeightPyramid.of(terrain.heights) if occlusion else None)
     scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g)
     executor = executor or SerialExecutor()
     job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / executor.workers,
@@ -465,17 +475,53 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     tasks = [(job, window) for window in windows]
     results = executor.map(_blend_task, tasks, progress=progress)
     filled, failed = 0, {}
+    blind = _BlindSpots(grid, len(scene.frames)) if occlusion else None
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
-        for window, (rgba, bad) in zip(windows, results):
+        for window, (rgba, bad, counts) in zip(windows, results):
             failed.update(bad)
+            if blind is not None:
+                blind.add(window, *counts)
             if rgba is not None:
                 filled += int(np.count_nonzero(rgba[3]))
                 writer.write(window, rgba)
     unusable = {**failed, **{name: "sees none of the terrain" for name in unseen}}
-    return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
-            "decode_reduction": job.reduction, "pad_px": job.pad,
-            "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
-            "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
+    report = {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
+              "decode_reduction": job.reduction, "pad_px": job.pad,
+              "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
+              "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
+    if blind is not None:
+        report["occlusion"] = blind.report([f.name for f in scene.frames])
+    return report
+
+
+class _BlindSpots:
+    """Blind-spot counts of a whole mosaic on its seam grid (:data:`SEAM_FACTOR` × coarser):
+    in how many photos each cell is hidden, whether no photo sees it, and per-photo totals."""
+
+    def __init__(self, grid: Grid, photos: int):
+        rows, cols = -(-grid.shape[0] // SEAM_FACTOR), -(-grid.shape[1] // SEAM_FACTOR)
+        self.cell_m2 = (grid.res * SEAM_FACTOR) ** 2
+        self.hidden_in = np.zeros((rows, cols), np.uint8)
+        self.unseen = np.zeros((rows, cols), bool)
+        self.by_photo = np.zeros(photos, np.int64)
+
+    def add(self, window: Window, hidden_in: np.ndarray, unseen: np.ndarray, by_photo: dict[int, int]) -> None:
+        """One window's counts (its seam-grid cells; ``window`` on multiples of SEAM_FACTOR)."""
+        r, c = window.row_off // SEAM_FACTOR, window.col_off // SEAM_FACTOR
+        self.hidden_in[r:r + hidden_in.shape[0], c:c + hidden_in.shape[1]] = hidden_in
+        self.unseen[r:r + unseen.shape[0], c:c + unseen.shape[1]] = unseen
+        for k, count in by_photo.items():
+            self.by_photo[k] += count
+
+    def report(self, names: list[str]) -> dict:
+        """``occlusion`` of the report: areas in m², regions counted 8-connected."""
+        occluded = self.hidden_in > 0
+        regions = measure.label(self.unseen, connectivity=2).max()
+        return {"occluded_area_m2": round(float(occluded.sum() * self.cell_m2), 2),
+                "photos_hiding_mean": round(float(self.hidden_in[occluded].mean()), 2) if occluded.any() else 0.0,
+                "unseen_area_m2": round(float(self.unseen.sum() * self.cell_m2), 2),
+                "unseen_regions": int(regions),
+                "hidden_m2_by_photo": {n: round(float(v * self.cell_m2), 2) for n, v in zip(names, self.by_photo)}}
 
 
 @dataclass(frozen=True)
@@ -495,13 +541,13 @@ class _Job:
 _CACHES: dict[tuple[int, float], PhotoCache] = {}
 
 
-def _blend_task(task: tuple[_Job, Window]) -> tuple[np.ndarray | None, dict[str, str]]:
-    """One window of the mosaic, in whichever process runs it: RGBA or None, and the photos
-    that could not be decoded."""
+def _blend_task(task: tuple[_Job, Window]) -> tuple[np.ndarray | None, dict[str, str], tuple]:
+    """One window of the mosaic, in whichever process runs it: RGBA or None, the photos that
+    could not be decoded and the window's blind-spot counts (see :class:`_BlindSpots`)."""
     job, window = task
     cache = _CACHES.setdefault((job.reduction, job.cache_mb), PhotoCache(job.reduction, job.cache_mb))
-    rgba = _blend_one(job.scene, job.grid, window, job.pad, job.terrain, cache, job.config)
-    return rgba, dict(cache.failed)
+    rgba, counts = _blend_one(job.scene, job.grid, window, job.pad, job.terrain, cache, job.config)
+    return rgba, dict(cache.failed), counts
 
 
 def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g: float) -> np.ndarray:
@@ -519,9 +565,10 @@ def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g
 
 
 def _coverage(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache) -> list[tuple]:
-    """For the photos that see ``sub``: ``(scene index, part, map_x, map_y, cost)``, with
-    ``part`` the (rows, cols) slices of ``sub`` their maps cover and ``cost`` (rows, cols) of
-    ``sub``, the tan of the off-nadir angle (+inf where the photo does not see the terrain)."""
+    """For the photos that see ``sub``: ``(scene index, part, map_x, map_y, cost, blind)``, with
+    ``part`` the (rows, cols) slices of ``sub`` their maps cover, ``cost`` (rows, cols) of
+    ``sub``, the tan of the off-nadir angle (+inf where the photo does not see the surface), and
+    ``blind`` (rows, cols) of ``sub``, the pixels hidden by the DSM (see :func:`_hide`)."""
     seen = []
     for k, (frame, box) in enumerate(zip(scene.frames, scene.boxes)):
         part = sub.slices(box)
@@ -529,11 +576,26 @@ def _coverage(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache) -> 
             continue
         cam = frame.camera.scaled(1 / cache.reduction)
         map_x, map_y, score = project_grid(frame, sub.part(*part), terrain, cam)
-        if np.isfinite(score).any():
+        blind = _hide(scene, k, sub.part(*part), terrain, score)
+        if np.isfinite(score).any() or blind.any():
             cost = np.full(sub.shape, np.inf, np.float32)
             cost[part] = score
-            seen.append((k, part, map_x, map_y, cost))
+            full = np.zeros(sub.shape, bool)
+            full[part] = blind
+            seen.append((k, part, map_x, map_y, cost, full))
     return seen
+
+
+def _hide(scene: _Scene, k: int, sub: Grid, terrain: Terrain, score: np.ndarray) -> np.ndarray:
+    """In true-ortho mode, set ``score`` (rows, cols of ``sub``) to +inf where the DSM
+    (``terrain``) hides the surface from photo ``k``; returns those pixels, (rows, cols) bool
+    (none outside true-ortho mode)."""
+    if scene.occlusion is None:
+        return np.zeros(score.shape, bool)
+    blind = np.isfinite(score)
+    blind &= hidden(sub, scene.frames[k].pose.C, terrain.heights, terrain.grid, scene.occlusion)
+    score[blind] = np.inf
+    return blind
 
 
 def _sample(scene: _Scene, k: int, part: tuple, map_x: np.ndarray, map_y: np.ndarray, shape: tuple,
@@ -556,7 +618,7 @@ def _patches(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache
     """Uncorrected ortho patches (rows, cols, 3) uint8 of the photos that see ``sub``, their
     valid masks and scene indices (for the gain statistics)."""
     patches, valid, index = [], [], []
-    for k, part, map_x, map_y, cost in _coverage(scene, sub, terrain, cache):
+    for k, part, map_x, map_y, cost, _ in _coverage(scene, sub, terrain, cache):
         patch = _sample(scene, k, part, map_x, map_y, sub.shape, cache, gain=False)
         if patch is not None:
             patches.append(patch)
@@ -566,8 +628,9 @@ def _patches(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache
 
 
 def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Terrain, cache: PhotoCache,
-               config: BlendConfig) -> np.ndarray | None:
-    """One output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it.
+               config: BlendConfig) -> tuple[np.ndarray | None, tuple]:
+    """One output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it; and its
+    blind-spot counts (see :func:`_coarse_seams`).
 
     Seamlines are placed among all the photos that see the padded window, on a grid
     :data:`SEAM_FACTOR` times coarser (seams need no finer detail, and the padded window's origin
@@ -576,42 +639,72 @@ def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Ter
     """
     padded = grid.window_grid(Window(window.col_off - pad, window.row_off - pad,
                                      window.width + 2 * pad, window.height + 2 * pad))
-    labels, winners = _coarse_seams(scene, padded, terrain, cache, config.edge_clip)
-    patches, valid = [], []
-    for position, k in enumerate(winners):
+    inner = (slice(pad, pad + window.height), slice(pad, pad + window.width))
+    labels, winners, counts = _coarse_seams(scene, padded, inner, terrain, cache, config.edge_clip)
+    patches, costs = [], []
+    for k in winners:
         part = padded.slices(scene.boxes[k])
         cam = scene.frames[k].camera.scaled(1 / cache.reduction)
         map_x, map_y, score = project_grid(scene.frames[k], padded.part(*part), terrain, cam)
-        seen = np.zeros(padded.shape, bool)
-        seen[part] = np.isfinite(score)
-        labels[(labels == position) & ~seen] = -1            # the coarse seams' last pixel at an edge
+        _hide(scene, k, padded.part(*part), terrain, score)
+        cost = np.full(padded.shape, np.inf, np.float32)
+        cost[part] = score
+        costs.append(cost)
         patches.append(_sample(scene, k, part, map_x, map_y, padded.shape, cache))
-        valid.append(seen)
-    inner = (slice(pad, pad + window.height), slice(pad, pad + window.width))
-    if not winners or not (labels[inner] >= 0).any():
-        return None
-    rgb, alpha = blend_window(patches, valid, labels, config.levels)
-    return np.concatenate([np.moveaxis(rgb[inner], 2, 0), alpha[inner][None]])
+    if not winners:
+        return None, counts
+    _settle(labels, costs)
+    if not (labels[inner] >= 0).any():
+        return None, counts
+    rgb, alpha = blend_window(patches, [np.isfinite(c) for c in costs], labels, config.levels)
+    return np.concatenate([np.moveaxis(rgb[inner], 2, 0), alpha[inner][None]]), counts
+
+
+def _settle(labels: np.ndarray, costs: list[np.ndarray]) -> None:
+    """Give the pixels of ``labels`` (rows, cols) whose photo does not see them at full resolution
+    (coarse seam cells across a photo's edge or blind spot) to the photo nearest nadir that does
+    (``costs[k]`` (rows, cols), +inf where photo ``k`` does not see), or to none (-1); in place."""
+    stack = np.stack(costs)
+    r, c = np.nonzero(labels >= 0)
+    wrong = ~np.isfinite(stack[labels[r, c], r, c])
+    r, c = r[wrong], c[wrong]
+    best = np.argmin(stack[:, r, c], axis=0)
+    labels[r, c] = np.where(np.isfinite(stack[best, r, c]), best, -1)
 
 
 #: Seamlines are placed on a grid this many times coarser than the mosaic's.
 SEAM_FACTOR = 4
 
 
-def _coarse_seams(scene: _Scene, padded: Grid, terrain: Terrain, cache: PhotoCache, edge_clip: float
-                  ) -> tuple[np.ndarray, list[int]]:
+def _coarse_seams(scene: _Scene, padded: Grid, inner: tuple[slice, slice], terrain: Terrain, cache: PhotoCache,
+                  edge_clip: float) -> tuple[np.ndarray, list[int], tuple]:
     """Seam labels (rows, cols) int16 of ``padded`` at full resolution, as positions in the
-    returned list of scene indices (the photos that win pixels), -1 where no photo sees it."""
+    returned list of scene indices (the photos that win pixels), -1 where no photo sees it; and
+    the blind-spot counts of the seam grid's cells over ``inner`` (the window within
+    ``padded``, on multiples of :data:`SEAM_FACTOR`): in how many photos each cell is hidden
+    (uint8), whether a photo covers it but none sees it (bool), and hidden cells per photo."""
     rows, cols = padded.shape
     f = SEAM_FACTOR
     coarse = Grid(padded.crs, padded.left, padded.top, padded.res * f, (-(-rows // f), -(-cols // f)))
     seen = [s for s in _coverage(scene, coarse, terrain, cache) if cache.get(scene.frames[s[0]]) is not None]
+    cells = tuple(slice(s.start // f, -(-s.stop // f)) for s in inner)
+    hidden_in = np.zeros(coarse.shape, np.uint8)
+    covered = np.zeros(coarse.shape, bool)
+    by_photo = {}
+    seen_any = np.zeros(coarse.shape, bool)
+    for k, _, _, _, cost, blind in seen:
+        hidden_in += blind
+        covered |= blind
+        seen_any |= np.isfinite(cost)
+        by_photo[k] = int(blind[cells].sum())
+    counts = (hidden_in[cells], (covered & ~seen_any)[cells], by_photo)
     if not seen:
-        return np.full(padded.shape, -1, np.int16), []
-    costs = [cost for *_, cost in seen]
+        return np.full(padded.shape, -1, np.int16), [], counts
+    costs = [cost for *_, cost, _ in seen]
     coarse_labels = seam_labels([np.isfinite(c) for c in costs], costs, edge_clip / f)
     used = np.unique(coarse_labels[coarse_labels >= 0])
     relabel = np.full(len(seen) + 1, -1, np.int16)
     relabel[used] = np.arange(len(used))
     labels = relabel[coarse_labels].repeat(f, axis=0).repeat(f, axis=1)[:rows, :cols]
-    return np.ascontiguousarray(labels), [seen[i][0] for i in used]
+    return np.ascontiguousarray(labels), [seen[i][0] for i in used], counts
+

@@ -4,6 +4,9 @@ Full mode (the default): tie points and a GPS-prior bundle adjustment (:mod:`aer
 fitted under the sparse points (or a given DEM), and the seamless mosaic of :mod:`aeromap.mosaic`.
 Quick mode: poses straight from the photos' GPS/IMU tags (or a ``cameras.json``), terrain from a
 DEM or a level plane at the take-off height, the nearest-to-nadir mosaic.
+True mode (true orthophoto): full mode's poses and DTM, then a DSM (``--dsm`` or matched from the
+photos, :mod:`aeromap.dsm`) over which every photo's blind spots are ray-traced
+(:mod:`aeromap.visibility`) and kept out of the seamless mosaic; what no photo sees stays no-data.
 
 Every stage leaves its artefact in the project; with ``resume`` the finished ones are read back
 instead of being run again.
@@ -43,6 +46,7 @@ class Mode(str, enum.Enum):
 
     FULL = "full"     # bundle adjustment, fitted DTM, seamlines and multiband blending
     QUICK = "quick"   # tags only (also accepted as "fast")
+    TRUE = "true"     # as full, over a DSM, each photo used only where it sees the surface
 
     @classmethod
     def _missing_(cls, value):
@@ -56,6 +60,7 @@ class MapConfig:
     mode: Mode = Mode.FULL
     resolution: float | None = None     # output pixel size in metres; default: the photos' GSD
     dem: Path | None = None             # terrain heights (any CRS); default: a level plane
+    dsm: Path | None = None             # surface heights for true mode (any CRS); default: matched
     ground_height: float | None = None  # that plane's height, for photos without relative altitude
     cameras: Path | None = None         # poses and cameras from a cameras.json instead of the tags
     feather_px: float = 12.0            # width of the blend across seams, output pixels (quick mode)
@@ -69,9 +74,11 @@ class MapConfig:
 
     def check(self) -> None:
         """Fail before any work if a named input file is missing or an option is out of range."""
-        for label, path in (("DEM", self.dem), ("cameras", self.cameras)):
+        for label, path in (("DEM", self.dem), ("DSM", self.dsm), ("cameras", self.cameras)):
             if path is not None and not Path(path).is_file():
                 raise InputError(f"{path}: {label} file not found")
+        if self.dsm is not None and self.mode is not Mode.TRUE:
+            raise InputError("--dsm is for --mode true (an ordinary orthophoto over a DSM leaves ghosts)")
         if self.resolution is not None and self.resolution <= 0:
             raise InputError(f"--resolution must be positive, got {self.resolution}")
 
@@ -133,20 +140,22 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     epsg = f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.to_wkt()
 
     points, rms = None, None
-    if config.mode is Mode.FULL and config.cameras is None:
+    if config.mode is not Mode.QUICK and config.cameras is None:
         priors = {p.name: Prior.of(p, config.sfm) for p in found.photos}
         frames, points, adjusted = _adjust(project, frames, priors, config, executor, epsg, takeoff, progress)
         rejected += [Rejected(r["image"], r["reason"]) for r in adjusted["rejected"]]
         rms = adjusted["reprojection_rms_px"]
 
     terrain, grid, gsd = _terrain(project, config, crs, frames, points, takeoff)
+    if config.mode is Mode.TRUE:
+        terrain, grid = _surface(project, config, frames, terrain, grid, executor, tick("dsm"))
 
     if not project.finished("ortho"):
         with project.stage("ortho") as info:
-            if config.mode is Mode.FULL:
+            if config.mode is not Mode.QUICK:
                 info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd,
                                            replace(config.blend, block=config.block), tick("ortho"),
-                                           config.cache_mb, executor))
+                                           config.cache_mb, executor, occlusion=config.mode is Mode.TRUE))
             else:
                 info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
                                         config.block, tick("ortho"), config.cache_mb))
@@ -155,6 +164,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
 
     used = [f for f in frames if f.name not in unusable]
     save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in used])
+    occlusion = project.stages["ortho"].get("occlusion")
     return project.write_report({
         "mode": config.mode.value,
         "crs": epsg,
@@ -166,6 +176,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
         "resolution_m": grid.res,
         "extent": list(grid.bounds),
         "size_px": list(grid.shape),
+        **({"occlusion": occlusion} if occlusion else {}),
     })
 
 
@@ -207,6 +218,28 @@ def _terrain(project: Project, config: MapConfig, crs: CRS, frames: list[Frame],
             write_heights(project.dtm, terrain.sample(dtm_grid), dtm_grid)
             info.update(source=str(config.dem or f"level plane at {plane:.2f} m"), dtm_res_m=dtm_grid.res)
     return terrain, grid, gsd
+
+
+def _surface(project: Project, config: MapConfig, frames: list[Frame], dtm: Terrain, grid: Grid,
+             executor: Executor, progress) -> tuple[Terrain, Grid]:
+    """The ``dsm`` stage of true mode: ``--dsm`` reprojected into the site CRS, or a DSM matched
+    from the photos over the mosaic's extent (holes filled from ``dtm``); writes ``dsm.tif``.
+    Returns the DSM and the mosaic's grid over it."""
+    if project.finished("dsm"):
+        dsm = Terrain.from_dem(project.dsm, grid.crs)
+    else:
+        with project.stage("dsm") as info:
+            if config.dsm is not None:
+                dsm = Terrain.from_dem(config.dsm, grid.crs)
+                info.update(source=str(config.dsm))
+            else:
+                from aeromap.dsm import dsm_from_photos
+                dsm, matched = dsm_from_photos(frames, dtm, grid.bounds, config.dsm_matching, executor, progress)
+                info.update(source="matched from the photos", **matched)
+            write_heights(project.dsm, dsm.heights, dsm.grid)
+            info.update(dsm_res_m=dsm.grid.res, dsm_size_px=list(dsm.grid.shape))
+    grid, _ = output_grid(frames, dsm, grid.res)
+    return dsm, grid
 
 
 def fitted_terrain(frames: list[Frame], points: np.ndarray, crs: CRS) -> tuple[Terrain, dict]:

@@ -10,6 +10,7 @@ from pyproj import CRS
 from aeromap.camera import Pose, load_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import grid_convergence, lla_to_world, ypr_to_R_wc
+from aeromap.opensfm import is_reconstruction, read_reconstruction
 from aeromap.ortho import Frame
 from aeromap.photos import Photo, Rejected
 
@@ -67,13 +68,16 @@ def frames_from_tags(photos: list[Photo], crs: CRS, takeoff: float | None,
 
 
 def frames_from_file(photos: list[Photo], path: Path, rejected: list[Rejected]) -> tuple[CRS, list[Frame]]:
-    """Frames with the cameras and poses of a ``cameras.json``; photos not in it are rejected."""
-    crs_text, known = load_cameras(path)
+    """Frames with the cameras and poses of a ``cameras.json`` or of an OpenSfM/ODM
+    ``reconstruction.json`` (shots named with or without the extension); photos not in it are
+    rejected."""
+    crs_text, known = read_reconstruction(path) if is_reconstruction(path) else load_cameras(path)
     frames = []
     for p in photos:
-        if p.name not in known:
+        key = p.name if p.name in known else Path(p.name).stem
+        if key not in known:
             rejected.append(Rejected(p.name, f"not in {path.name}"))
             continue
-        camera, pose = known[p.name]
+        camera, pose = known[key]
         frames.append(Frame(p.name, p.path, camera, pose))
     return CRS.from_user_input(crs_text), frames

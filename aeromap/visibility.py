@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit, prange
 
 from aeromap.rasters import Grid
-from aeromap.terrain import height_at
+from aeromap.terrain import Terrain, height_at
 
 #: A surface this much above the ray (m) hides the point (below it: interpolation noise).
 TOLERANCE_M = 0.05
@@ -138,3 +138,22 @@ def hidden(grid: Grid, camera_centre: np.ndarray, dsm: np.ndarray, dsm_grid: Gri
     _hidden_grid(affine, step, np.asarray(camera_centre, float), np.ascontiguousarray(dsm, np.float32), geo,
                  pyramid.data, pyramid.offsets, pyramid.shapes, pyramid.top, out)
     return out
+
+
+def hidden_in(frames: list, grid: Grid, dsm: Terrain) -> np.ndarray:
+    """(rows, cols) uint8 over ``grid``: in how many of the photos whose view covers each pixel
+    the DSM (same CRS as ``grid``) hides the surface there (0: seen by every photo that covers
+    it). ``frames``: :class:`aeromap.ortho.Frame` s."""
+    from aeromap.ortho import project_grid, seen_bounds
+
+    count = np.zeros(grid.shape, np.uint8)
+    pyramid = HeightPyramid.of(dsm.heights)
+    for frame in frames:
+        box = seen_bounds(frame, dsm)
+        part = grid.slices(box) if box is not None else None
+        if part is None:
+            continue
+        sub = grid.part(*part)
+        _, _, score = project_grid(frame, sub, dsm)
+        count[part] += np.isfinite(score) & hidden(sub, frame.pose.C, dsm.heights, dsm.grid, pyramid)
+    return count
