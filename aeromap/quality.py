@@ -142,15 +142,6 @@ def bare_ground(dsm_path, dtm_path, tolerance: float = 0.1) -> Callable[[Grid], 
     return select
 
 
-def on_roofs(dsm_path, dtm_path, min_height: float) -> Callable[[Grid], bool]:
-    """A ``select`` for :func:`measure_offsets`: blocks wholly on surfaces at least
-    ``min_height`` metres above the DTM (roofs of buildings taller than that)."""
-    def select(block: Grid) -> bool:
-        above = _heights_on(dsm_path, block, Resampling.min) - _heights_on(dtm_path, block, Resampling.max)
-        return bool(np.ma.min(above) >= min_height)
-    return select
-
-
 # ------------------------------------------------------------------ true orthophotos vs truth
 
 def read_rgb_on(path, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
@@ -198,7 +189,8 @@ def roof_shifts(image: np.ndarray, valid: np.ndarray, reference: np.ndarray, roo
     ``roofs``: (rows, cols) int labels (0 = none) on the same grid as the (rows, cols, 3)
     images. Each roof's bounding box plus ``margin`` pixels is phase-correlated (grey gradient
     magnitude, Hann window; pixels without data take the window's mean), so the shift is that
-    of the roof's outline. Roofs touching the image's no-data by more than a third are skipped.
+    of the roof's outline. Roofs with more than a tenth of their own pixels without data (cut
+    by the image's edge) are skipped.
     """
     def edges(rgb: np.ndarray, ok: np.ndarray) -> np.ndarray:
         grey = rgb.mean(axis=2).astype(np.float32)
@@ -206,13 +198,11 @@ def roof_shifts(image: np.ndarray, valid: np.ndarray, reference: np.ndarray, roo
         return cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
 
     shifts = []
-    for box in ndimage.find_objects(roofs):
-        if box is None:
+    for label, box in enumerate(ndimage.find_objects(roofs), start=1):
+        if box is None or valid[box][roofs[box] == label].mean() < 0.9:
             continue
         win = tuple(slice(max(s.start - margin, 0), s.stop + margin) for s in box)
         ok = valid[win]
-        if ok.mean() < 2 / 3 or min(ok.shape) < 16:
-            continue
         hann = cv2.createHanningWindow(ok.shape[::-1], cv2.CV_32F)
         (dx, dy), _ = cv2.phaseCorrelate(edges(reference[win], np.ones_like(ok)), edges(image[win], ok), hann)
         shifts.append((dx, dy))

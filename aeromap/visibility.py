@@ -140,13 +140,14 @@ def hidden(grid: Grid, camera_centre: np.ndarray, dsm: np.ndarray, dsm_grid: Gri
     return out
 
 
-def hidden_in(frames: list, grid: Grid, dsm: Terrain) -> np.ndarray:
-    """(rows, cols) uint8 over ``grid``: in how many of the photos whose view covers each pixel
-    the DSM (same CRS as ``grid``) hides the surface there (0: seen by every photo that covers
-    it). ``frames``: :class:`aeromap.ortho.Frame` s."""
+def blind_spot_counts(frames: list, grid: Grid, dsm: Terrain) -> tuple[np.ndarray, np.ndarray]:
+    """Over ``grid`` (the DSM's CRS): how many photos' views cover each pixel, and in how many
+    of those the DSM hides the surface there; two (rows, cols) uint8. A pixel is occluded
+    where the second is positive and seen by no photo where both are equal and positive.
+    ``frames``: :class:`aeromap.ortho.Frame` s."""
     from aeromap.ortho import project_grid, seen_bounds
 
-    count = np.zeros(grid.shape, np.uint8)
+    covering, hiding = np.zeros(grid.shape, np.uint8), np.zeros(grid.shape, np.uint8)
     pyramid = HeightPyramid.of(dsm.heights)
     for frame in frames:
         box = seen_bounds(frame, dsm)
@@ -155,5 +156,7 @@ def hidden_in(frames: list, grid: Grid, dsm: Terrain) -> np.ndarray:
             continue
         sub = grid.part(*part)
         _, _, score = project_grid(frame, sub, dsm)
-        count[part] += np.isfinite(score) & hidden(sub, frame.pose.C, dsm.heights, dsm.grid, pyramid)
-    return count
+        covered = np.isfinite(score)
+        covering[part] += covered
+        hiding[part] += covered & hidden(sub, frame.pose.C, dsm.heights, dsm.grid, pyramid)
+    return covering, hiding

@@ -46,3 +46,21 @@ def map_in_process(images: Path, out: Path, resolution: float, *options: str) ->
     """Run :func:`map_command` to the end; the stage reports of its ``report.json``."""
     subprocess.run(map_command(images, out, resolution, *options), check=True, capture_output=True)
     return json.loads((out / "report.json").read_text())["stages"]
+
+
+#: Lines measured by tests for the report at the end of the run (see :func:`measured`).
+_MEASURED: list[str] = []
+
+
+@pytest.fixture(scope="session")
+def measured():
+    """``measured(line)`` adds a line to the "measured" section printed at the end of the run
+    (side-by-side comparisons worth reading even when every test passes)."""
+    return _MEASURED.append
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _MEASURED:
+        terminalreporter.section("measured")
+        for line in _MEASURED:
+            terminalreporter.write_line(line)
