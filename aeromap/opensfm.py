@@ -44,10 +44,23 @@ def _camera(data: dict) -> Camera:
                   data.get("p1", 0.0), data.get("p2", 0.0), data.get("k3", 0.0))
 
 
+def _enu_to_site(to_site: Transformer, at: np.ndarray, site: np.ndarray) -> np.ndarray:
+    """The rotation (3, 3) from the topocentric axes at ``at`` to the site CRS's axes there
+    (``site``: ``at`` in the site CRS): the grid convergence, the map's scale factor removed."""
+    axes = np.array(to_site.transform(*(at[:, None] + np.eye(3)))) - site[:, None]
+    u, _, vt = np.linalg.svd(axes)
+    return u @ vt
+
+
 def read_reconstruction(path: str | Path) -> tuple[str, dict[str, tuple[Camera, Pose]]]:
     """The first (largest) reconstruction of an OpenSfM ``reconstruction.json``: the UTM CRS
     (as ``EPSG:…``) and ``{shot name: (camera, pose)}`` with poses in that CRS (heights as
-    OpenSfM's, above its reference altitude)."""
+    OpenSfM's, above its reference altitude).
+
+    UTM shrinks or stretches horizontal distances by its scale factor (1 ± 0.0004 within a
+    zone) and not heights, so a shot re-projects a point a few metres away within
+    ``f · |1 − k| · offset / depth`` pixels of where OpenSfM does: ≈ 0.3 px at most for a
+    point 30 m aside at 70 m."""
     try:
         rec = json.loads(Path(path).read_text())[0]
         ref = rec["reference_lla"]
@@ -66,6 +79,5 @@ def read_reconstruction(path: str | Path) -> tuple[str, dict[str, tuple[Camera, 
         R_cw, _ = cv2.Rodrigues(np.asarray(shot["rotation"], float))
         C_topo = -R_cw.T @ np.asarray(shot["translation"], float)
         C = np.array(to_site.transform(*C_topo))
-        axes = np.array(to_site.transform(*(C_topo[:, None] + np.eye(3)))) - C[:, None]   # ENU axes in UTM
-        frames[name] = (cameras[shot["camera"]], Pose(C, axes @ R_cw.T))
+        frames[name] = (cameras[shot["camera"]], Pose(C, _enu_to_site(to_site, C_topo, C) @ R_cw.T))
     return f"EPSG:{CRS(crs).to_epsg()}", frames
