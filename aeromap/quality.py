@@ -6,7 +6,6 @@ Both rasters are resampled onto one grid over their common area and compared blo
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -17,7 +16,6 @@ import rasterio.warp
 from rasterio.enums import Resampling
 from rasterio.vrt import WarpedVRT
 from rasterio.windows import Window
-from scipy import ndimage
 
 from aeromap.errors import GeoError
 from aeromap.rasters import Grid
@@ -140,72 +138,3 @@ def bare_ground(dsm_path, dtm_path, tolerance: float = 0.1) -> Callable[[Grid], 
         heights = [_heights_on(path, block, Resampling.max) for path in (dsm_path, dtm_path)]
         return bool(np.ma.max(np.abs(heights[0] - heights[1])) <= tolerance)
     return select
-
-
-# ------------------------------------------------------------------ true orthophotos vs truth
-
-def read_rgb_on(path, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-    """An RGB(A) raster resampled (area average) onto ``grid``: (rows, cols, 3) float32 and the
-    (rows, cols) bool mask of pixels with data."""
-    with rasterio.open(path) as src, WarpedVRT(src, crs=grid.crs, transform=grid.transform, width=grid.shape[1],
-                                               height=grid.shape[0], resampling=Resampling.average) as vrt:
-        data = vrt.read(masked=True)
-        valid = ~np.ma.getmaskarray(data[:3]).any(axis=0)
-        if vrt.count == 4:
-            valid &= data[3].filled(0) >= 255
-        return np.moveaxis(np.asarray(data[:3].filled(0), np.float32), 0, 2), valid
-
-
-def colour_mismatch(image: np.ndarray, valid: np.ndarray, reference: np.ndarray, block: int = 40,
-                    tolerance: float = 0.25) -> np.ndarray:
-    """Pixels of ``image`` whose colour is not the ``reference``'s: (rows, cols) bool.
-
-    ``image``, ``reference``: (rows, cols, 3) float on one grid; ``valid`` (rows, cols) bool.
-    Both are smoothed over 3 × 3 pixels; each ``block`` × ``block`` block's brightness ratio
-    (the median over its valid pixels) is divided out, so photo gains and vignetting are not
-    mismatches; a pixel mismatches where the colour then differs by more than ``tolerance`` of
-    the reference's brightness (the roof of one building and the grass beside it differ by ≥ 40 %).
-    """
-    a = cv2.blur(np.where(valid[..., None], image, 0).astype(np.float32), (3, 3))
-    b = cv2.blur(reference.astype(np.float32), (3, 3))
-    ratio = np.where(valid, a.sum(axis=2) / np.maximum(b.sum(axis=2), 1.0), np.nan)
-    rows, cols = valid.shape
-    br, bc = -(-rows // block), -(-cols // block)
-    padded = np.full((br * block, bc * block), np.nan, np.float32)
-    padded[:rows, :cols] = ratio
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        gain = np.nanmedian(padded.reshape(br, block, bc, block), axis=(1, 3))
-    gain = np.nan_to_num(gain, nan=1.0).repeat(block, 0).repeat(block, 1)[:rows, :cols]
-    error = np.linalg.norm(a / np.maximum(gain, 1e-3)[..., None] - b, axis=2)
-    return valid & (error > tolerance * np.linalg.norm(b, axis=2) + 3.0)
-
-
-def roof_shifts(image: np.ndarray, valid: np.ndarray, reference: np.ndarray, roofs: np.ndarray,
-                margin: int = 20) -> np.ndarray:
-    """Where each roof lies in ``image`` relative to ``reference``: (N, 2) shifts in pixels
-    (columns, rows), one per labelled roof.
-
-    ``roofs``: (rows, cols) int labels (0 = none) on the same grid as the (rows, cols, 3)
-    images. Each roof's bounding box plus ``margin`` pixels is phase-correlated (grey gradient
-    magnitude, Hann window; pixels without data take the window's mean), so the shift is that
-    of the roof's outline. Roofs with more than a tenth of their own pixels without data (cut
-    by the image's edge) are skipped.
-    """
-    def edges(rgb: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        grey = rgb.mean(axis=2).astype(np.float32)
-        grey[~ok] = grey[ok].mean() if ok.any() else 0
-        return cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
-
-    shifts = []
-    for label, box in enumerate(ndimage.find_objects(roofs), start=1):
-        if box is None or valid[box][roofs[box] == label].mean() < 0.9:
-            continue
-        win = tuple(slice(max(s.start - margin, 0), s.stop + margin) for s in box)
-        ok = valid[win]
-        hann = cv2.createHanningWindow(ok.shape[::-1], cv2.CV_32F)
-        (dx, dy), _ = cv2.phaseCorrelate(edges(reference[win], np.ones_like(ok)), edges(image[win], ok), hann)
-        shifts.append((dx, dy))
-    return np.reshape(shifts, (-1, 2))
-
-

@@ -5,6 +5,7 @@
     python docs/figures.py digits OUT.jpg POLARITY IMAGE...   # readings drawn on the images
     python docs/figures.py viewer OUT.jpg INDEX.html [ZOOM_IN]    # the web viewer in Chromium
     python docs/figures.py live OUT.jpg PHOTOS_DIR N...           # the live map after N photos
+    python docs/figures.py true OUT.jpg SURVEY LABEL=ORTHO.tif...  # crops around the tallest roofs
 """
 
 from __future__ import annotations
@@ -128,6 +129,46 @@ def live(out: str, photos: str, *counts: str) -> None:
     cv2.imwrite(out, np.hstack(shots), [cv2.IMWRITE_JPEG_QUALITY, 88])
 
 
+def true(out: str, survey: str, *labelled: str, roofs: int = 2, half_m: float = 16.0) -> None:
+    """Crops (2 × ``half_m`` wide) of the simulated survey's truth and of each ``LABEL=ORTHO.tif``
+    around its ``roofs`` tallest buildings that the first orthophoto shows whole: one row per
+    building, one column per raster; no-data magenta."""
+    from scipy import ndimage
+
+    truth = Path(survey) / "truth"
+    rasters = [("truth", str(truth / "ortho.tif"))] + [tuple(item.split("=", 1)) for item in labelled]
+    with rasterio.open(truth / "dsm.tif") as dsm, rasterio.open(truth / "dtm.tif") as dtm:
+        above, transform = dsm.read(1) - dtm.read(1), dsm.transform
+    labels, _ = ndimage.label(above > 12)
+    boxes = ndimage.find_objects(labels)
+    heights = ndimage.maximum(above, labels, range(1, len(boxes) + 1))
+    rows = []
+    with rasterio.open(rasters[1][1]) as first:
+        for i in np.argsort(heights)[::-1]:
+            r, c = [(s.start + s.stop) / 2 for s in boxes[i]]
+            e, n = transform * (c, r)
+            b = first.bounds
+            if b.left + half_m < e < b.right - half_m and b.bottom + half_m < n < b.top - half_m:
+                rows.append(np.hstack([_crop_around(path, e, n, half_m, label) for label, path in rasters]))
+            if len(rows) == roofs:
+                break
+    cv2.imwrite(out, cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+
+def _crop_around(path: str, e: float, n: float, half_m: float, label: str, px: int = 320) -> np.ndarray:
+    """(px, px, 3) uint8 of ``path`` around (e, n), no-data magenta, ``label`` written on it."""
+    transform = rasterio.transform.from_bounds(e - half_m, n - half_m, e + half_m, n + half_m, px, px)
+    with rasterio.open(path) as src, WarpedVRT(src, transform=transform, width=px, height=px,
+                                               resampling=Resampling.average) as vrt:
+        data = vrt.read()
+    rgb = np.moveaxis(data[:3], 0, 2).copy()
+    if data.shape[0] == 4:
+        rgb[data[3] == 0] = (255, 0, 255)
+    cv2.rectangle(rgb, (0, 0), (px - 1, px - 1), (255, 255, 255), 2)
+    cv2.putText(rgb, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.65, (255, 255, 255), 2)
+    return rgb
+
+
 if __name__ == "__main__":
-    commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live}
+    commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live, "true": true}
     commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -5,81 +5,20 @@ over their DSM."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
-import rasterio
-from scipy import ndimage
 from skimage import measure
 
-from aeromap.photos import scan
+from aeromap.errors import InputError
+from aeromap.judge import SurveyTruth
 from aeromap.pipeline import MapConfig, Mode, run_map
-from aeromap.poses import frames_from_file
-from aeromap.quality import colour_mismatch, measure_offsets, read_rgb_on, roof_shifts
-from aeromap.rasters import Grid
 from aeromap.simulate import SurveySpec, simulate
-from aeromap.terrain import Terrain
-from aeromap.visibility import blind_spot_counts
 from tests.conftest import shared
 
 #: 30 photos from 60 m over 14 buildings 15–30 m tall: a quarter to half the flight height.
 TOWN = SurveySpec(building_height=(15.0, 30.0))
-ROOF_MIN_M = 12.0           # taller than any tree: DSM above the DTM by this much is a roof
-
-
-@dataclass
-class Truth:
-    """The town's truth on a map's grid: true colours (rows, cols, 3), the pixels hidden from
-    some photo that covers them (``occluded``) or from all (``unseen``), a band of ~0.2 m
-    around every wall (resampling blurs it; the roof-edge test judges it), labelled roofs and
-    the heights (rows, cols) above the ground."""
-
-    town: Path
-    grid: Grid
-    above: np.ndarray
-    reference: np.ndarray
-    occluded: np.ndarray
-    unseen: np.ndarray
-    walls: np.ndarray
-    roofs: np.ndarray
-
-    @classmethod
-    def on(cls, town: Path, ortho: Path) -> "Truth":
-        with rasterio.open(ortho) as src:
-            grid = Grid(src.crs, src.bounds.left, src.bounds.top, src.res[0], (src.height, src.width))
-        dsm = Terrain.from_dem(town / "truth" / "dsm.tif", grid.crs)
-        above = dsm.sample(grid) - Terrain.from_dem(town / "truth" / "dtm.tif", grid.crs).sample(grid)
-        _, frames = frames_from_file(scan(town / "images").photos, town / "truth" / "poses.json", [])
-        covering, hiding = blind_spot_counts(frames, grid, dsm)
-        walls = ndimage.maximum_filter(above, 9) - ndimage.minimum_filter(above, 9) > 1.0
-        roofs = measure.label(ndimage.binary_opening(above > ROOF_MIN_M, iterations=3))
-        return cls(town, grid, above, read_rgb_on(town / "truth" / "ortho.tif", grid)[0], hiding > 0,
-                   (covering > 0) & (hiding == covering), walls, roofs)
-
-    def score(self, ortho: Path) -> dict:
-        """Ghosts (wrong colour on occluded ground or roofs, off the wall band) as a share of
-        the occluded area, roof outline shifts and block offsets (GSD), unseen pixels filled."""
-        image, valid = read_rgb_on(ortho, self.grid)
-        ghosts = colour_mismatch(image, valid, self.reference) & self.occluded & ~self.walls
-        shifts = np.hypot(*roof_shifts(image, valid, self.reference, self.roofs).T)
-        reference = self.town / "truth" / "ortho.tif"
-        ground = measure_offsets(ortho, reference, self.grid.res, 64, select=self._where(lambda h: abs(h) <= 0.1))
-        roofs = measure_offsets(ortho, reference, self.grid.res, 64, select=self._where(lambda h: h >= ROOF_MIN_M))
-        unseen = self.unseen & ~self.walls
-        return {"ghost_share": ghosts.sum() / self.occluded.sum(), "roofs_judged": len(shifts),
-                "roof_shift_max_gsd": shifts.max(), "ground_rmse_gsd": ground.rmse_m / self.grid.res,
-                "roof_rmse_gsd": roofs.rmse_m / self.grid.res, "roof_blocks": len(roofs.shifts),
-                "unseen_filled_share": (valid & unseen).sum() / max(unseen.sum(), 1)}
-
-
-    def _where(self, test):
-        """A ``select`` for :func:`measure_offsets`: blocks whose heights above the ground all pass ``test``."""
-        def select(block: Grid) -> bool:
-            part = self.grid.slices(block.bounds)
-            return part is not None and bool(np.all(test(self.above[part])))
-        return select
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +40,8 @@ def true_map(town, tmp_path_factory) -> tuple[Path, dict]:
 
 
 @pytest.fixture(scope="module")
-def truth(town, true_map) -> Truth:
-    return Truth.on(town, true_map[0])
+def truth(town, true_map) -> SurveyTruth:
+    return SurveyTruth.on(town, true_map[0])
 
 
 def test_true_orthophoto_has_no_ghosts_and_true_roofs(true_map, truth, measured):
@@ -160,3 +99,16 @@ def _line(score: dict) -> str:
             f"{score['roof_shift_max_gsd']:.2f} GSD ({score['roofs_judged']} roofs), offsets RMSE ground "
             f"{score['ground_rmse_gsd']:.2f} / roofs {score['roof_rmse_gsd']:.2f} GSD, "
             f"{100 * score['unseen_filled_share']:.1f} % of the unseen area filled")
+
+
+def test_resume_reads_the_dsm_back_and_bad_options_are_refused(small_survey, tmp_path):
+    truth = small_survey / "truth"
+    config = MapConfig(mode=Mode.TRUE, dsm=truth / "dsm.tif", cameras=truth / "poses.json", resolution=0.2)
+    first = run_map(small_survey / "images", tmp_path, config)
+    again = run_map(small_survey / "images", tmp_path, replace(config, resume=True))
+    assert again["stages"]["dsm"]["resumed"] and again["stages"]["ortho"]["resumed"]
+    assert again["occlusion"] == first["occlusion"] and first["occlusion"]["occluded_area_m2"] > 0
+    with pytest.raises(InputError, match="--dsm is for --mode true"):
+        run_map(small_survey / "images", tmp_path / "quick", MapConfig(mode=Mode.QUICK, dsm=truth / "dsm.tif"))
+    with pytest.raises(InputError, match="DSM file not found"):
+        run_map(small_survey / "images", tmp_path / "missing", MapConfig(mode=Mode.TRUE, dsm=tmp_path / "no.tif"))
