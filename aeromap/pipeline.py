@@ -24,9 +24,10 @@ import numpy as np
 from pyproj import CRS
 
 from aeromap.camera import load_cameras, save_cameras
+from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError
-from aeromap.geodesy import site_crs
 from aeromap.execute import Executor, make_executor
+from aeromap.geodesy import site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
 from aeromap.ortho import Frame, footprint, orthomosaic, seen_bounds
 from aeromap.photos import Rejected, scan
@@ -68,6 +69,7 @@ class MapConfig:
     cache_mb: float = 1500.0            # decoded photos kept in memory
     sfm: SfmConfig = SfmConfig()        # tie points and adjustment (full mode)
     blend: BlendConfig = BlendConfig()  # seamlines, gains and multiband blending (full mode)
+    matching: DsmConfig = DsmConfig()   # the DSM from the photos (true mode without --dsm)
     scheduler: str | None = None        # where per-photo work runs (see aeromap.execute)
     workers: int | None = None          # how many workers (default: all cores)
     resume: bool = False                # read back the stages a previous run finished
@@ -233,8 +235,7 @@ def _surface(project: Project, config: MapConfig, frames: list[Frame], dtm: Terr
                 dsm = Terrain.from_dem(config.dsm, grid.crs)
                 info.update(source=str(config.dsm))
             else:
-                from aeromap.dsm import dsm_from_photos
-                dsm, matched = dsm_from_photos(frames, dtm, grid.bounds, config.dsm_matching, executor, progress)
+                dsm, matched = dsm_from_photos(frames, dtm, grid.bounds, config.matching, executor, progress)
                 info.update(source="matched from the photos", **matched)
             write_heights(project.dsm, dsm.heights, dsm.grid)
             info.update(dsm_res_m=dsm.grid.res, dsm_size_px=list(dsm.grid.shape))

@@ -1,0 +1,237 @@
+"""DSM from photo pairs (aeromap.dsm) against the truth of a simulated survey with its true poses."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from aeromap.camera import load_cameras
+from aeromap.dsm import (
+    DsmConfig,
+    PairTask,
+    dsm_from_photos,
+    fill_holes,
+    match,
+    match_pair,
+    search_heights,
+    select_pairs,
+)
+from aeromap.errors import ReconstructionError
+from aeromap.execute import ProcessExecutor, SerialExecutor
+from aeromap.ortho import Frame
+from aeromap.simulate import SurveySpec, simulate
+from aeromap.terrain import Terrain
+
+#: 2 lines of 5 photos, 800 × 600 px at 60 m (GSD 10 cm); seed 5 puts four buildings (5–10 m)
+#: wholly where two photos or more see them.
+SPEC = SurveySpec(seed=5, lines=2, photos_per_line=5, image_width=800, image_height=600, buildings=16, trees=30)
+#: Full-resolution matching onto the truth's 0.25 m cells; objects are at most 10 m high here.
+CONFIG = DsmConfig(res=0.25, reduction=1, max_object_height=20.0)
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    """Frames with the true poses, the true DTM as terrain, the true DSM, and the bounds to map."""
+    out = tmp_path_factory.mktemp("dsm_survey")
+    simulate(out, SPEC)
+    crs, poses = load_cameras(out / "truth" / "poses.json")
+    frames = [Frame(name, out / "images" / name, camera, pose) for name, (camera, pose) in sorted(poses.items())]
+    dtm = Terrain.from_dem(out / "truth" / "dtm.tif", crs)
+    truth = Terrain.from_dem(out / "truth" / "dsm.tif", crs)
+    w, s, e, n = truth.grid.bounds
+    return frames, dtm, truth, (w + 10, s + 10, e - 10, n - 10)
+
+
+@pytest.fixture(scope="module")
+def result(survey):
+    frames, dtm, _, bounds = survey
+    return dsm_from_photos(frames, dtm, bounds, CONFIG, SerialExecutor())
+
+
+def seen_by(frames: list[Frame], terrain: Terrain, grid, margin: float = 20.0) -> np.ndarray:
+    """How many photos see each cell's surface point inside ``margin`` pixels of their edges."""
+    e, n = grid.centres()
+    ee, nn = np.meshgrid(e, n)
+    xyz = np.vstack([ee.ravel(), nn.ravel(), terrain.sample(grid).ravel()])
+    count = np.zeros(ee.size, int)
+    for f in frames:
+        ji = f.camera.project(xyz, f.pose)
+        count += ((ji[0] > margin) & (ji[0] < f.camera.width - margin)
+                  & (ji[1] > margin) & (ji[1] < f.camera.height - margin))
+    return count.reshape(grid.shape)
+
+
+def measure(dsm: Terrain, frames, dtm: Terrain, truth: Terrain) -> dict:
+    """Median |DSM − truth| on open ground (2 m or more from objects) and roofs (0.5 m or more in
+    from their edges), and the footprint IoU of the buildings, where two photos or more see the
+    surface."""
+    grid = dsm.grid
+    true, ground, got = truth.sample(grid), dtm.sample(grid), dsm.heights
+    seen = seen_by(frames, truth, grid) >= 2
+    above = true - ground
+    objects = cv2.dilate((above > 0.3).astype(np.uint8), np.ones((17, 17), np.uint8)) > 0   # 2 m around
+    labels, count = ndimage.label(above > 2.0)
+    ids = np.arange(1, count + 1)
+    area = ndimage.sum(np.ones_like(above), labels, ids) * grid.res ** 2
+    inside = ndimage.minimum(seen.astype(float), labels, ids) > 0
+    buildings = ids[(area >= 60.0) & inside]            # trees are under 40 m², buildings over 80
+    truth_mask = np.isin(labels, buildings)
+    found = np.zeros(grid.shape, bool)
+    for i in buildings:
+        around = cv2.dilate((labels == i).astype(np.uint8), np.ones((25, 25), np.uint8)) > 0
+        found |= around & (got - ground > np.median(above[labels == i]) / 2)
+    roofs = cv2.erode(truth_mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0   # 0.5 m in
+    error = np.abs(got - true)
+    return {"ground": float(np.median(error[seen & ~objects])), "roofs": float(np.median(error[roofs])),
+            "roofs_p90": float(np.percentile(error[roofs], 90)), "buildings": len(buildings),
+            "iou": float((truth_mask & found).sum() / (truth_mask | found).sum())}
+
+
+def test_dsm_matches_the_true_surface(survey, result):
+    frames, dtm, truth, bounds = survey
+    dsm, _ = result
+    assert dsm.heights.dtype == np.float32 and np.isfinite(dsm.heights).all()
+    assert dsm.grid.res == 0.25 and dsm.grid.crs == dtm.grid.crs
+    w, s, e, n = dsm.grid.bounds
+    assert w <= bounds[0] and s <= bounds[1] and e >= bounds[2] and n >= bounds[3]
+    m = measure(dsm, frames, dtm, truth)
+    print("DSM accuracy:", m)
+    assert m["buildings"] >= 3
+    assert m["ground"] < 0.08            # measured 0.028 m
+    assert m["roofs"] < 0.12             # measured 0.023 m; the DTM alone is 5–10 m off there
+    assert m["roofs_p90"] < 0.4          # measured 0.08 m
+    assert m["iou"] > 0.85               # measured 0.92
+
+
+def test_report_accounts_for_every_cell(result):
+    dsm, report = result
+    assert report["pairs_matched"] >= 10 and report["pairs_skipped"] == []
+    assert report["points"] > 1_000_000
+    assert report["cells"] == dsm.heights.size
+    assert report["cells_matched"] + report["cells_interpolated"] + report["cells_terrain"] == report["cells"]
+    assert report["cells_matched"] > 0.25 * report["cells"]
+    assert report["cells_interpolated"] > 0 and report["cells_terrain"] > 0
+
+
+def test_cells_no_pair_sees_take_the_terrain(survey, result):
+    _, dtm, _, _ = survey
+    dsm, _ = result
+    corner = (slice(0, 40), slice(0, 40))              # 10 m square at the scene's corner, unseen
+    np.testing.assert_allclose(dsm.heights[corner], dtm.sample(dsm.grid)[corner], atol=1e-4)
+
+
+def along_and_across(frames: list[Frame]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The first photo's next one on its line (baseline down the photos) and its nearest photo on
+    the next line, flown the other way (baseline across them, photos turned 180°)."""
+    c = np.array([f.pose.C for f in frames])
+    d = c - c[0]
+    same_line = np.abs(d[:, 0]) < 5
+    along = int(np.argmin(np.where(same_line & (np.arange(len(c)) > 0), np.hypot(d[:, 0], d[:, 1]), np.inf)))
+    across = int(np.argmin(np.where(~same_line, np.hypot(d[:, 0], d[:, 1]), np.inf)))
+    return (0, along), (0, across)
+
+
+@pytest.mark.parametrize("kind", ["along", "across"])
+def test_a_pair_triangulates_the_same_surface_in_either_order(survey, kind):
+    frames, dtm, truth, _ = survey
+    i, j = along_and_across(frames)[kind == "across"]
+    grid = truth.grid
+    spec = (grid.left, grid.top, grid.res, *grid.shape)
+    heights = search_heights(frames[i], dtm, CONFIG)
+    out = {}
+    for a, b in ((i, j), (j, i)):
+        res = match_pair(PairTask(frames[a], frames[b], heights, spec, CONFIG))
+        assert res.error is None and res.points > 50_000
+        err = res.z - truth.heights.flat[res.cells]
+        print(f"{kind} pair {a}-{b}: {res.cells.size} cells, median |error| {np.median(np.abs(err)):.3f} m, "
+              f"bias {np.median(err):+.3f} m")
+        assert np.median(np.abs(err)) < 0.1 and abs(np.median(err)) < 0.03
+        assert np.mean(np.abs(err) < 0.5) > 0.8
+        out[a, b] = dict(zip(res.cells.tolist(), res.z.tolist()))
+    common = out[i, j].keys() & out[j, i].keys()
+    assert len(common) > 0.8 * min(len(out[i, j]), len(out[j, i]))
+    diff = np.array([out[i, j][k] - out[j, i][k] for k in common])
+    assert abs(np.median(diff)) < 0.05 and np.median(np.abs(diff)) < 0.15   # no offset, like noise
+
+
+def test_pairs_are_unique_overlapping_and_in_two_directions(survey):
+    frames, dtm, _, _ = survey
+    pairs = select_pairs(frames, dtm.z_range, CONFIG)
+    assert pairs == sorted(set(pairs)) and all(i < j for i, j in pairs)
+    assert {i for p in pairs for i in p} == set(range(len(frames)))
+    c = np.array([f.pose.C for f in frames])
+    base = np.array([c[j] - c[i] for i, j in pairs])
+    across = np.abs(base[:, 0]) > np.abs(base[:, 1])
+    assert across.any() and (~across).any()
+    assert (np.linalg.norm(base, axis=1) / 60.0 >= CONFIG.min_base_ratio).all()
+
+
+def test_an_undecodable_photo_is_skipped_and_reported(survey, tmp_path):
+    frames, dtm, _, bounds = survey
+    bad = tmp_path / frames[1].name
+    bad.write_bytes(b"\xff\xd8 not really a JPEG")
+    some = [frames[0], Frame(bad.name, bad, frames[1].camera, frames[1].pose), *frames[2:4]]
+    config = DsmConfig(max_object_height=20.0)          # photos at 1/2, cells of 5 GSD: 0.5 m
+    dsm, report = dsm_from_photos(some, dtm, bounds, config)
+    assert np.isfinite(dsm.heights).all() and dsm.grid.res == pytest.approx(0.5, abs=0.02)
+    assert report["pairs_matched"] >= 1 and report["pairs_skipped"]
+    for skipped in report["pairs_skipped"]:
+        assert bad.name in skipped["pair"] and "cannot decode" in skipped["reason"]
+
+
+def test_pairs_matched_in_worker_processes_give_the_same_dsm(survey):
+    frames, dtm, _, bounds = survey
+    config = DsmConfig(res=0.5, max_object_height=20.0)
+    done = []
+    with ProcessExecutor(2) as executor:
+        there, report = dsm_from_photos(frames[:4], dtm, bounds, config, executor, lambda i, n: done.append((i, n)))
+    here, same = dsm_from_photos(frames[:4], dtm, bounds, config, SerialExecutor())
+    assert report == same and done[-1] == (report["pairs_matched"],) * 2
+    np.testing.assert_array_equal(there.heights, here.heights)
+
+
+def test_no_pair_to_match_is_an_error(survey, tmp_path):
+    frames, dtm, _, bounds = survey
+    with pytest.raises(ReconstructionError, match="no pair"):
+        dsm_from_photos(frames[:1], dtm, bounds, CONFIG)
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"")
+    broken = [Frame(f"{i}.jpg", bad, f.camera, f.pose) for i, f in enumerate(frames[:3])]
+    with pytest.raises(ReconstructionError, match="could be matched"):
+        dsm_from_photos(broken, dtm, bounds, CONFIG)
+
+
+def test_holes_by_walls_are_filled_with_the_ground_not_the_roof():
+    ground = np.full((60, 80), 100.0, np.float32)
+    heights = ground.copy()
+    heights[20:40, 20:40] = 108.0                      # a roof, 5 m square
+    heights[20:40, 40:46] = np.nan                     # unseen ground along its east wall
+    heights[28:31, 28:31] = np.nan                     # a small hole in the roof
+    heights[:, 60:] = np.nan                           # unseen: 7 columns within 1.9 m, 13 beyond
+    filled, interpolated, fallback = fill_holes(heights, ground, 0.25, 1.9)
+    assert filled.dtype == np.float32 and np.isfinite(filled).all()
+    assert (interpolated, fallback) == (20 * 6 + 9 + 60 * 7, 60 * 13)
+    np.testing.assert_allclose(filled[20:40, 40:46], 100.0, atol=0.05)
+    np.testing.assert_allclose(filled[28:31, 28:31], 108.0, atol=0.05)
+    np.testing.assert_allclose(filled[:, 60:], 100.0, atol=0.05)
+
+
+def test_matching_drops_what_the_right_photo_cannot_see():
+    """A block 30 px of disparity in front of a background at 10: the 20 columns of background left
+    of it in the left photo are hidden in the right one and come out unmatched, block and
+    background at their disparities."""
+    rng = np.random.default_rng(1)
+    texture = lambda w: cv2.GaussianBlur(rng.integers(0, 255, (200, w), dtype=np.uint8), (0, 0), 1.0)
+    background, block = texture(520), texture(80)
+    left, right = background[:, :500].copy(), background[:, 10:510].copy()
+    left[50:150, 250:330], right[50:150, 220:300] = block[50:150], block[50:150]
+    inside = np.ones(left.shape, bool)
+    d = match(left, right, inside, inside, 64, DsmConfig())
+    rows = slice(60, 140)
+    assert np.isnan(d[rows, 233:248]).mean() > 0.9              # hidden (a block's width is blurred)
+    block_d, ground_d = d[rows, 260:320], d[rows, 100:200]
+    assert np.nanmedian(block_d) == pytest.approx(30, abs=0.2) and np.isfinite(block_d).mean() > 0.9
+    assert np.nanmedian(ground_d) == pytest.approx(10, abs=0.2) and np.isfinite(ground_d).mean() > 0.9
+    assert np.isnan(d[:, :64]).all()                               # SGBM's search margin
