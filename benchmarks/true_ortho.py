@@ -52,18 +52,13 @@ def main() -> None:
     if not (truth_dir / "survey.json").exists():
         simulate(town, TOWN)
     known = dict(cameras=truth_dir / "poses.json")
-    runs = {
-        "aeromap true (true DSM)": lambda out: run_map(town / "images", out, MapConfig(
-            mode=Mode.TRUE, dsm=truth_dir / "dsm.tif", **known)),
-        "aeromap full over the DSM": lambda out: run_map(town / "images", out, MapConfig(
-            mode=Mode.FULL, dem=truth_dir / "dsm.tif", **known)),
-    }
+    runs = [("aeromap true (true DSM)", "true", MapConfig(mode=Mode.TRUE, dsm=truth_dir / "dsm.tif", **known)),
+            ("aeromap full over the DSM", "full_dsm", MapConfig(mode=Mode.FULL, dem=truth_dir / "dsm.tif", **known))]
     results, truth = {}, None
-    for label, run in runs.items():
-        out = town / label.split(" (")[0].replace(" ", "_")
-        report, seconds = timed(run, out)
-        truth = truth or SurveyTruth.on(town, out / "orthophoto.tif")
-        results[label] = {**truth.score(out / "orthophoto.tif"), "seconds": seconds,
+    for label, folder, config in runs:
+        report, seconds = timed(run_map, town / "images", town / folder, config)
+        truth = truth or SurveyTruth.on(town, town / folder / "orthophoto.tif")
+        results[label] = {**truth.score(town / folder / "orthophoto.tif"), "seconds": seconds,
                           "occlusion": report.get("occlusion")}
     if importlib.util.find_spec("orthority"):
         from tests.peer_orthority import nearest_nadir_mosaic
@@ -71,7 +66,7 @@ def main() -> None:
         mosaic, seconds = timed(nearest_nadir_mosaic, town / "images", truth_dir / "poses.json",
                                 truth_dir / "dsm.tif", truth.grid, town / "orthority")
         results["orthority over the DSM"] = {**truth.score(mosaic), "seconds": seconds}
-    out = town / "aeromap_true_from_photos"
+    out = town / "true_from_photos"
     report, seconds = timed(run_map, town / "images", out, MapConfig(mode=Mode.TRUE))
     results["aeromap true (SfM, matched DSM)"] = {**SurveyTruth.on(town, out / "orthophoto.tif").score(
         out / "orthophoto.tif"), "seconds": seconds, "occlusion": report.get("occlusion")}
