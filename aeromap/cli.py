@@ -214,7 +214,8 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
 @click.option("--dsm", type=click.Path(path_type=Path),
               help="Surface heights for --mode true (GeoTIFF, any CRS; default: matched from the photos).")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
-@click.option("--cameras", type=click.Path(path_type=Path), help="Poses and cameras from a cameras.json, or ODM/OpenSfM's reconstruction.json.")
+@click.option("--cameras", type=click.Path(path_type=Path),
+              help="Poses and cameras from a cameras.json, or ODM/OpenSfM's reconstruction.json.")
 @click.option("--resume", is_flag=True, help="Keep the stages a previous run into OUT finished.")
 @click.option("--scheduler", help="Where per-photo work runs: local (a process pool, the default), "
                                   "serial, dask, or a Dask scheduler address (tcp://host:8786).")

@@ -461,7 +461,7 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     With ``occlusion`` (true orthophoto: ``terrain`` is a DSM) each photo is valid only where
     the DSM does not hide the surface from it (:func:`aeromap.visibility.hidden`), so seams keep
     clear of blind spots and a pixel no photo sees stays no-data; the report's ``occlusion``
-    says how much was hidden and how much no photo sees (:func:`occlusion_report`).
+    says how much was hidden and how much no photo sees (:class:`_BlindSpots`).
     """
     seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
     unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
