@@ -30,19 +30,24 @@ too: parallelise over windows (threads), not inside one.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 import rasterio
+import shapely.geometry
 from numba import njit
+from rasterio import features
 from rasterio.windows import Window
 from skimage import measure
 
 from aeromap.execute import SerialExecutor
+from aeromap.geodesy import geometry_to_lonlat
 from aeromap.ortho import GDAL_CACHE_MB, Frame, PhotoCache, project_grid, reduction_for, seen_bounds
-from aeromap.rasters import CogWriter, Grid
+from aeromap.rasters import CogWriter, Grid, atomic_path
 from aeromap.terrain import Terrain
 from aeromap.visibility import HeightPyramid, hidden
 
@@ -448,7 +453,8 @@ class _Scene:
 
 def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
                    config: BlendConfig = BlendConfig(), progress: Callable[[int, int], None] | None = None,
-                   cache_mb: float = 1500.0, executor=None, occlusion: bool = False) -> dict:
+                   cache_mb: float = 1500.0, executor=None, occlusion: bool = False,
+                   unseen_path: Path | None = None) -> dict:
     """Write the seamless mosaic of ``frames`` on ``grid`` as an RGBA COG at ``path``.
 
     Gains are solved once on a coarse grid; then every output window, padded by
@@ -461,7 +467,8 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     With ``occlusion`` (true orthophoto: ``terrain`` is a DSM) each photo is valid only where
     the DSM does not hide the surface from it (:func:`aeromap.visibility.hidden`), so seams keep
     clear of blind spots and a pixel no photo sees stays no-data; the report's ``occlusion``
-    says how much was hidden and how much no photo sees (:class:`_BlindSpots`).
+    says how much was hidden and how much no photo sees (:class:`_BlindSpots`), and
+    ``unseen_path`` (GeoJSON) gets the outlines of the places no photo sees.
     """
     seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
     unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
@@ -491,6 +498,8 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
               "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
     if blind is not None:
         report["occlusion"] = blind.report([f.name for f in scene.frames])
+        if unseen_path is not None:
+            blind.write_geojson(unseen_path)
     return report
 
 
@@ -499,10 +508,11 @@ class _BlindSpots:
     in how many photos each cell is hidden, whether no photo sees it, and per-photo totals."""
 
     def __init__(self, grid: Grid, photos: int):
-        rows, cols = -(-grid.shape[0] // SEAM_FACTOR), -(-grid.shape[1] // SEAM_FACTOR)
-        self.cell_m2 = (grid.res * SEAM_FACTOR) ** 2
-        self.hidden_in = np.zeros((rows, cols), np.uint8)
-        self.unseen = np.zeros((rows, cols), bool)
+        shape = (-(-grid.shape[0] // SEAM_FACTOR), -(-grid.shape[1] // SEAM_FACTOR))
+        self.grid = Grid(grid.crs, grid.left, grid.top, grid.res * SEAM_FACTOR, shape)
+        self.cell_m2 = self.grid.res ** 2
+        self.hidden_in = np.zeros(shape, np.uint8)
+        self.unseen = np.zeros(shape, bool)
         self.by_photo = np.zeros(photos, np.int64)
 
     def add(self, window: Window, hidden_in: np.ndarray, unseen: np.ndarray, by_photo: dict[int, int]) -> None:
@@ -522,6 +532,16 @@ class _BlindSpots:
                 "unseen_area_m2": round(float(self.unseen.sum() * self.cell_m2), 2),
                 "unseen_regions": int(regions),
                 "hidden_m2_by_photo": {n: round(float(v * self.cell_m2), 2) for n, v in zip(names, self.by_photo)}}
+
+    def write_geojson(self, path: Path) -> None:
+        """The places no photo sees as lon/lat polygons with their areas (m²), a FeatureCollection."""
+        polygons = [shapely.geometry.shape(g) for g, _ in features.shapes(
+            self.unseen.view(np.uint8), mask=self.unseen, transform=self.grid.transform, connectivity=8)]
+        lonlat = geometry_to_lonlat(polygons, self.grid.crs) if polygons else []
+        items = [{"type": "Feature", "geometry": shapely.geometry.mapping(g),
+                  "properties": {"area_m2": round(p.area, 2)}} for p, g in zip(polygons, lonlat)]
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps({"type": "FeatureCollection", "features": items}))
 
 
 @dataclass(frozen=True)

@@ -157,7 +157,8 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
             if config.mode is not Mode.QUICK:
                 info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd,
                                            replace(config.blend, block=config.block), tick("ortho"),
-                                           config.cache_mb, executor, occlusion=config.mode is Mode.TRUE))
+                                           config.cache_mb, executor, occlusion=config.mode is Mode.TRUE,
+                                           unseen_path=project.unseen))
             else:
                 info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
                                         config.block, tick("ortho"), config.cache_mb))

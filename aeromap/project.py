@@ -71,6 +71,7 @@ class Project:
     orthophoto = property(lambda self: self.root / "orthophoto.tif")
     dtm = property(lambda self: self.root / "dtm.tif")
     dsm = property(lambda self: self.root / "dsm.tif")
+    unseen = property(lambda self: self.root / "unseen.geojson")
     cameras = property(lambda self: self.root / "cameras.json")
     report_path = property(lambda self: self.root / "report.json")
     sfm_dir = property(lambda self: self.root / "sfm")

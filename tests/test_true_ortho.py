@@ -8,6 +8,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 from skimage import measure
 
@@ -61,6 +62,11 @@ def test_the_report_counts_the_blind_spots(true_map, truth):
     assert occlusion["unseen_regions"] >= measure.label(truth.unseen & ~truth.walls).max() // 4 > 0
     assert 1 < occlusion["photos_hiding_mean"] < 10
     assert sum(occlusion["hidden_m2_by_photo"].values()) >= occlusion["occluded_area_m2"]
+    places = json.loads((true_map[0].parent / "unseen.geojson").read_text())["features"]
+    assert len(places) == occlusion["unseen_regions"]
+    assert sum(f["properties"]["area_m2"] for f in places) == pytest.approx(occlusion["unseen_area_m2"], rel=1e-3)
+    lon, lat = np.array(places[0]["geometry"]["coordinates"][0]).T
+    assert abs(lat - TOWN.lat).max() < 0.01 and abs(lon - TOWN.lon).max() < 0.01
 
 
 def test_full_mode_and_orthority_over_the_dsm_leave_ghosts(town, true_map, truth, tmp_path, measured):
