@@ -4,9 +4,15 @@ Each pair of neighbouring photos (large footprint overlap, baseline / height in 
 rectified onto one common orientation whose x axis runs along the baseline, so the second photo is
 always to the right of the first and disparities are positive, whatever the flight direction
 (along-track pairs, whose baseline runs down the photos, are simply turned a quarter). It is
-matched with ``cv2.StereoSGBM`` both ways (left-right check), triangulated with ``Q`` and reduced,
-in its own task, to per-cell medians on the DSM grid. The DSM is the median over pairs of those,
-small holes are interpolated (as heights above the terrain) and the rest take the terrain.
+matched with ``cv2.StereoSGBM`` both ways (left-right check) over all the disparities the surface
+may have, and what that leaves unmatched again over a narrow band around the largest disparity
+matched nearby (:func:`match_near`: roofs with little or repeating texture, seen near the edge of
+a photo as tall roofs are, otherwise take a false period of their pattern or none). It is then
+triangulated with ``Q`` and reduced, in its own task, to per-cell medians on the DSM grid. The DSM
+is the median over pairs of those, small holes are interpolated (as heights above the terrain) and
+the rest take the terrain. Each photo is paired in two baseline directions with its best
+neighbour on either side: the top of a tall object near a photo's edge is seen by the next photo
+on that side only.
 
 Frames: world = (E, N, height) in the terrain's CRS; a pair's rectified frame is a camera frame
 (x right, y down, z forward) at the first photo's centre, ``R_wr`` rectified → world.
@@ -46,7 +52,8 @@ class DsmConfig:
     res: float | None = None        # DSM cell size; None: res_per_gsd × the photos' GSD, to the cm
     res_per_gsd: float = 5.0        # (0.25 m at 5 cm GSD: ≈ 6 matched pixels per cell and pair)
     reduction: int = 2              # photos decoded at 1/reduction (1, 2, 4, 8) for matching
-    neighbours: int = 2             # pairs per photo: its best-overlapping neighbours
+    neighbours: int = 2             # baseline directions per photo, each with its best-overlapping
+                                    # neighbour on either side
     min_overlap: float = 0.3        # footprint overlap of a pair, as a fraction of the smaller one
     min_base_ratio: float = 0.1     # baseline / height: below, depth is too uncertain;
     max_base_ratio: float = 1.0     # above, the two views differ too much to match
@@ -57,6 +64,9 @@ class DsmConfig:
     speckle_window: int = 100       # SGBM: blobs of fewer pixels than this ...
     speckle_range: int = 2          # ... whose disparities vary by at most this are dropped
     lr_tolerance: float = 1.0       # largest difference of left→right and right→left disparities
+    band: int = 32                  # holes are matched again over this many disparities (a multiple
+                                    # of 16, under a roof pattern's period) around the largest one
+    prior_reach: int = 256          # matched within this many pixels (a roof's width)
     max_disparities: int = 1024     # cap on a pair's disparity range
     min_points: int = 2             # points a pair must have in a cell to give it a height
     max_spread: float = 0.5         # cells whose pair heights spread more (MAD σ) are dropped
@@ -67,6 +77,8 @@ class DsmConfig:
         if self.reduction not in (1, 2, 4, 8) or self.block_size < 3 or self.block_size % 2 == 0:
             raise ValueError(f"DSM matching needs a reduction of 1, 2, 4 or 8 and an odd block size "
                              f">= 3, not {self.reduction} and {self.block_size}")
+        if self.band < 16 or self.band % 16:
+            raise ValueError(f"DSM matching needs a band of disparities that is a multiple of 16, not {self.band}")
         if self.neighbours < 1 or (self.res is not None and self.res <= 0):
             raise ValueError(f"DSM matching needs neighbours >= 1 and res > 0: {self}")
 
@@ -169,11 +181,13 @@ def search_heights(frame: Frame, terrain: Terrain, config: DsmConfig) -> tuple[f
 
 
 def select_pairs(frames: list[Frame], z_range: tuple[float, float], config: DsmConfig) -> list[tuple[int, int]]:
-    """Index pairs (i < j) of ``frames``: for each photo, ``config.neighbours`` of the photos whose
-    footprints (between the heights ``z_range``) overlap its own most and whose baseline / height
-    ratio is in range, each in a baseline direction at least :data:`MIN_TURN_DEG` from those
-    already chosen while there are such (occlusions and repetitive texture differ between
-    directions); each pair once."""
+    """Index pairs (i < j) of ``frames``: for each photo, among the photos whose footprints (between
+    the heights ``z_range``) overlap its own most and whose baseline / height ratio is in range, its
+    best one in each of ``config.neighbours`` baseline directions at least :data:`MIN_TURN_DEG`
+    apart while there are such (occlusions and repetitive texture differ between directions), and
+    in each of those directions its best one on the other side too: half-way up to the camera a
+    photo sees half as wide, so the top of a tall object near its edge is seen by the next photo on
+    that side only. Each pair once."""
     if len(frames) < 2:
         return []
     boxes = np.array([footprint(f, *z_range) for f in frames])
@@ -190,12 +204,20 @@ def select_pairs(frames: list[Frame], z_range: tuple[float, float], config: DsmC
         ok = (overlap >= config.min_overlap) & (ratio >= config.min_base_ratio) & (ratio <= config.max_base_ratio)
         ok[i] = False
         candidates = [int(j) for j in np.argsort(-overlap, kind="stable") if ok[j]]
-        angles = np.degrees(np.arctan2(base[:, 1], base[:, 0])) % 180
+        heading = np.degrees(np.arctan2(base[:, 1], base[:, 0])) % 360
+        angles = heading % 180
         chosen: list[int] = []
-        while candidates and len(chosen) < config.neighbours:
+        directions = 0
+        while candidates and directions < config.neighbours:
             apart = [j for j in candidates if all(_turn(angles[j], angles[k]) >= MIN_TURN_DEG for k in chosen)]
-            chosen.append((apart or candidates)[0])
-            candidates.remove(chosen[-1])
+            j = (apart or candidates)[0]
+            # the other side: the same direction (undirected), the opposite heading
+            behind = [k for k in candidates if k != j and _turn(angles[k], angles[j]) < MIN_TURN_DEG
+                      and abs((heading[k] - heading[j] + 180) % 360 - 180) > 90]
+            for k in [j] + behind[:1]:
+                chosen.append(k)
+                candidates.remove(k)
+            directions += 1
         pairs.update((min(i, j), max(i, j)) for j in chosen)
     return sorted(pairs)
 
@@ -208,7 +230,8 @@ def _turn(a: float, b: float) -> float:
 
 def match_pair(task: PairTask) -> PairResult:
     """Decode, rectify, match both ways and triangulate one pair: its per-cell median heights, or
-    the reason it gave none (a photo that cannot be decoded, no overlap)."""
+    the reason it gave none (a photo that cannot be decoded, no overlap). Cells get the heights of
+    :func:`match_all`'s points, and those it left empty those of :func:`match_near`'s."""
     names = (task.left.name, task.right.name)
     cache = PhotoCache(task.config.reduction, budget_mb=0)
     images = []
@@ -224,12 +247,22 @@ def match_pair(task: PairTask) -> PairResult:
         return _failed(names, rect)
     grey = [cv2.remap(img, mx, my, cv2.INTER_LINEAR) for img, (mx, my) in zip(images, rect.maps)]
     inside = [_inside(mx, my, cam, task.config.block_size) for (mx, my), cam in zip(rect.maps, cams)]
-    disparity = match(grey[0], grey[1], inside[0], inside[1], rect.disparities, task.config)
+    first = match_all(grey[0], grey[1], inside[0], inside[1], rect.disparities, task.config)
+    near = match_near(grey[0], grey[1], inside[0], inside[1], rect.disparities, first, task.config)
+    second = ~np.isfinite(first)
+    disparity = np.where(second, near, first)
     xyz = triangulate(disparity, rect)
+    second = second[np.isfinite(disparity)]
     lo, hi = task.z_range
-    xyz = xyz[:, (xyz[2] >= lo) & (xyz[2] <= hi)]
-    cells, z = cell_medians(xyz, task.grid, task.config.min_points)
-    return PairResult(names, cells, z, xyz.shape[1])
+    inside_z = (xyz[2] >= lo) & (xyz[2] <= hi)
+    cells, z = cell_medians(xyz[:, inside_z & ~second], task.grid, task.config.min_points)
+    # the second pass's heights only go where the first gave none: besides the roofs the first
+    # left empty, it puts the roof's disparity on walls, over ground the first pass may have seen
+    cells_2, z_2 = cell_medians(xyz[:, inside_z & second], task.grid, task.config.min_points)
+    new = ~np.isin(cells_2, cells, assume_unique=True)
+    cells, z = np.concatenate([cells, cells_2[new]]), np.concatenate([z, z_2[new]])
+    order = np.argsort(cells)
+    return PairResult(names, cells[order], z[order], int(inside_z.sum()))
 
 
 def _failed(names: tuple[str, str], reason: str) -> PairResult:
@@ -301,7 +334,15 @@ def _rectify_map(cam: Camera, R_cr: np.ndarray, K: np.ndarray, size: tuple[int, 
 def match(left: np.ndarray, right: np.ndarray, left_ok: np.ndarray, right_ok: np.ndarray, count: int,
           config: DsmConfig) -> np.ndarray:
     """Disparities (rows, cols) float32 of the rectified grey ``left`` (right pixel = left column −
-    disparity), NaN where unmatched, outside either photo or failing the left-right check.
+    disparity), NaN where unmatched, outside either photo or failing the left-right check: those
+    of :func:`match_all`, and in its holes those of :func:`match_near`."""
+    first = match_all(left, right, left_ok, right_ok, count, config)
+    return np.where(np.isfinite(first), first, match_near(left, right, left_ok, right_ok, count, first, config))
+
+
+def match_all(left: np.ndarray, right: np.ndarray, left_ok: np.ndarray, right_ok: np.ndarray, count: int,
+              config: DsmConfig) -> np.ndarray:
+    """Disparities (rows, cols) float32 of :func:`match`, searched over all of 0 … ``count`` − 1.
 
     SGBM leaves the first ``count`` columns of its left image unmatched: the overlap starts after
     them (:func:`rectify`), and the right → left pass (the flipped pair) runs on the columns the
@@ -325,6 +366,83 @@ def match(left: np.ndarray, right: np.ndarray, left_ok: np.ndarray, right_ok: np
     back = d_right[rr, c_right]
     ok &= (back >= 0) & (np.abs(back - d_left) <= config.lr_tolerance) & right_ok[rr, c_right]
     return np.where(ok, d_left, np.nan).astype(np.float32)
+
+
+def match_near(left: np.ndarray, right: np.ndarray, left_ok: np.ndarray, right_ok: np.ndarray, count: int,
+               disparity: np.ndarray, config: DsmConfig) -> np.ndarray:
+    """Disparities (rows, cols) float32 for the holes (NaN, past the first ``count`` columns) of
+    ``disparity`` (:func:`match_all`), searched over only ``config.band`` of them around the largest
+    one matched within ``config.prior_reach`` pixels; NaN elsewhere and where unmatched.
+
+    Searched over all disparities, a roof with little or repeating texture along the baseline
+    matches about as well at every period of its pattern. Tall roofs are mostly seen near the edge
+    of a photo: the part of the roof that the other photo misses takes a false period, and SGBM's
+    smoothing carries it across the roof, which the left-right check then rejects, leaving a strip
+    by a roof edge matched. Over a band narrower than the period around that strip's disparity,
+    the roof has one match. A hole's band is that of the largest disparity around it (holes are
+    mostly such roofs, beside the disparities found at their edges); where that is wrong (ground
+    beside a wall, hidden in one photo) the narrow search mostly finds no consistent match.
+
+    The right photo is shifted, pixel by pixel, by the start of the band (which moves in steps of
+    half its width, so the shift is constant over large areas) and matched both ways over the
+    band. A match is kept where the two ways agree, both ends lie in the same band and its right
+    pixel is none that a match of ``disparity`` took already (a right pixel sees one surface).
+    """
+    n = config.band
+    out = np.full(left.shape, np.nan, np.float32)
+    matched = np.isfinite(disparity)
+    todo = ~matched & left_ok
+    todo[:, :count] = False
+    if n >= count or not todo.any() or not matched.any():
+        return out
+    prior = _largest_around(np.where(matched, disparity, -1).astype(np.float32), config.prior_reach)
+    todo &= prior >= 0
+    rows_todo, cols_todo = np.flatnonzero(todo.any(1)), np.flatnonzero(todo.any(0))
+    if rows_todo.size == 0:
+        return out
+    # match only the holes' rows and columns, with margins for the windows and for SGBM's
+    # search margin either way
+    pad = 2 * config.block_size
+    r0, r1 = max(rows_todo[0] - pad, 0), min(rows_todo[-1] + pad + 1, left.shape[0])
+    c0, c1 = max(cols_todo[0] - n - pad, 0), min(cols_todo[-1] + n + pad + 1, left.shape[1])
+    part = (slice(r0, r1), slice(c0, c1))
+    step = n // 2
+    offset = np.clip(np.floor(prior[part] / step) * step - step // 2, 0, count - n).astype(np.int64)
+    source = np.arange(c0, c1) - offset                # each pixel's column in the right photo
+    valid = source >= 0
+    source = np.maximum(source, 0)
+    shifted = np.where(valid, np.take_along_axis(right[r0:r1], source, 1), 0).astype(np.uint8)
+    shifted_ok = valid & np.take_along_axis(right_ok[r0:r1], source, 1)
+    sgbm = _matcher(n, config)
+    sub = np.ascontiguousarray(left[part])
+    d_left = sgbm.compute(sub, shifted) / np.float32(16)
+    d_right = cv2.flip(sgbm.compute(cv2.flip(shifted, 1), cv2.flip(sub, 1)), 1) / np.float32(16)
+    c_right = np.rint(np.arange(c1 - c0) - d_left).astype(np.int64)
+    ok = todo[part] & (d_left >= 1) & (d_left <= n - 2) & (c_right >= 0)
+    c_right = np.where(ok, c_right, 0)
+    back, right_offset = np.take_along_axis(d_right, c_right, 1), np.take_along_axis(offset, c_right, 1)
+    ok &= ((np.abs(back - d_left) <= config.lr_tolerance) & np.take_along_axis(shifted_ok, c_right, 1)
+           & (right_offset == offset))
+    total = np.where(ok, d_left + offset, 0).astype(np.float32)
+    rows_m, cols_m = np.nonzero(matched)
+    taken = np.zeros(left.shape, bool)
+    taken[rows_m, np.clip(np.rint(cols_m - disparity[matched]), 0, left.shape[1] - 1).astype(np.int64)] = True
+    target = np.clip(np.rint(np.arange(c0, c1) - total), 0, left.shape[1] - 1).astype(np.int64)
+    ok &= ~np.take_along_axis(taken[r0:r1], target, 1)
+    out[part][ok] = total[ok]
+    return out
+
+
+def _largest_around(values: np.ndarray, reach: int, block: int = 8) -> np.ndarray:
+    """Per pixel of ``values`` (rows, cols) float32, the largest value within about ``reach`` pixels
+    (a square, on blocks of ``block`` pixels): (rows, cols) float32."""
+    rows, cols = values.shape
+    padded = np.full((-(-rows // block) * block, -(-cols // block) * block), -np.inf, np.float32)
+    padded[:rows, :cols] = values
+    blocks = padded.reshape(padded.shape[0] // block, block, -1, block).max(axis=(1, 3))
+    size = reach // block // 2 * 2 + 1
+    blocks = cv2.dilate(blocks, np.ones((size, size), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
+    return np.repeat(np.repeat(blocks, block, 0), block, 1)[:rows, :cols]
 
 
 def _matcher(count: int, config: DsmConfig) -> cv2.StereoSGBM:

@@ -29,6 +29,13 @@ from aeromap.terrain import Terrain
 SPEC = SurveySpec(seed=5, lines=2, photos_per_line=5, image_width=800, image_height=600, buildings=16, trees=30)
 #: Full-resolution matching onto the truth's 0.25 m cells; objects are at most 10 m high here.
 CONFIG = DsmConfig(res=0.25, reduction=1, max_object_height=20.0)
+#: As SPEC with six buildings 15–30 m high, up to half-way to the camera: their roofs are seen by
+#: two or three photos, mostly near their edges. Seed 4 puts two of them wholly, three partly where
+#: two photos or more see their roofs.
+TALL_SPEC = SurveySpec(seed=4, lines=2, photos_per_line=5, image_width=800, image_height=600,
+                       building_height=(15.0, 30.0), buildings=6)
+#: As CONFIG, searching up to the default 40 m above the terrain.
+TALL_CONFIG = DsmConfig(res=0.25, reduction=1)
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +43,20 @@ def survey(tmp_path_factory):
     """Frames with the true poses, the true DTM as terrain, the true DSM, and the bounds to map."""
     out = tmp_path_factory.mktemp("dsm_survey")
     simulate(out, SPEC)
+    return load_survey(out)
+
+
+@pytest.fixture(scope="module")
+def tall_survey(tmp_path_factory):
+    """:func:`survey` of :data:`TALL_SPEC`."""
+    out = tmp_path_factory.mktemp("dsm_tall_survey")
+    simulate(out, TALL_SPEC)
+    return load_survey(out)
+
+
+def load_survey(out):
+    """Frames with the true poses, the true DTM as terrain, the true DSM, and the bounds to map
+    (10 m in from the scene's) of the survey simulated in ``out``."""
     crs, poses = load_cameras(out / "truth" / "poses.json")
     frames = [Frame(name, out / "images" / name, camera, pose) for name, (camera, pose) in sorted(poses.items())]
     dtm = Terrain.from_dem(out / "truth" / "dtm.tif", crs)
@@ -100,9 +121,58 @@ def test_dsm_matches_the_true_surface(survey, result):
     print("DSM accuracy:", m)
     assert m["buildings"] >= 3
     assert m["ground"] < 0.08            # measured 0.028 m
-    assert m["roofs"] < 0.12             # measured 0.023 m; the DTM alone is 5–10 m off there
-    assert m["roofs_p90"] < 0.4          # measured 0.08 m
+    assert m["roofs"] < 0.12             # measured 0.021 m; the DTM alone is 5–10 m off there
+    assert m["roofs_p90"] < 0.4          # measured 0.07 m
     assert m["iou"] > 0.85               # measured 0.92
+
+
+def measure_tall(dsm: Terrain, frames, dtm: Terrain, truth: Terrain) -> dict:
+    """Where two photos or more see the surface, away (1 m or more) from walls: the median |DSM −
+    truth| of roofs (12 m or more above the terrain) and the share of them within 1 m, the median
+    |DSM − truth| of open ground (2 m or more from objects), and the IoU of the cells more than
+    7.5 m above the terrain in the DSM and in the truth; with the numbers of roof and ground cells."""
+    grid = dsm.grid
+    true, ground, got = truth.sample(grid), dtm.sample(grid), dsm.heights
+    above = true - ground
+    walls = cv2.morphologyEx((above > 7.5).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
+    kept = (seen_by(frames, truth, grid) >= 2) & (cv2.dilate(walls, np.ones((9, 9), np.uint8)) == 0)
+    roofs = kept & (above > 12.0)
+    open_ground = kept & (cv2.dilate((above > 0.3).astype(np.uint8), np.ones((17, 17), np.uint8)) == 0)
+    error = np.abs(got - true)
+    high, high_true = kept & (got - ground > 7.5), kept & (above > 7.5)
+    return {"roofs": float(np.median(error[roofs])), "roofs_within_1m": float(np.mean(error[roofs] < 1.0)),
+            "ground": float(np.median(error[open_ground])),
+            "iou": float((high & high_true).sum() / (high | high_true).sum()),
+            "roof_cells": int(roofs.sum()), "ground_cells": int(open_ground.sum())}
+
+
+def test_tall_buildings_have_their_roofs(tall_survey):
+    """Roofs near the camera, seen near the photos' edges and with a repeating texture, come out at
+    their height, not at the ground's or missing."""
+    frames, dtm, truth, bounds = tall_survey
+    dsm, report = dsm_from_photos(frames, dtm, bounds, TALL_CONFIG, SerialExecutor())
+    m = measure_tall(dsm, frames, dtm, truth)
+    print("tall DSM accuracy:", m, "pairs", report["pairs_matched"])
+    assert m["roof_cells"] > 3000        # 3671
+    assert m["roofs"] < 0.1              # measured 0.029 m (0.059 before the narrow second search)
+    assert m["roofs_within_1m"] > 0.8    # measured 0.92 (0.64: roofs at ground height or missing)
+    assert m["ground"] < 0.08            # measured 0.029 m
+    assert m["iou"] > 0.85               # measured 0.96 (0.70)
+
+
+def test_photos_pair_with_their_neighbours_on_either_side(tall_survey):
+    """Half-way up to the camera a photo sees half as wide: the top of a tall building near its
+    edge is seen by its neighbour on that side only."""
+    frames, dtm, _, _ = tall_survey
+    pairs = set(select_pairs(frames, dtm.z_range, TALL_CONFIG))
+    c = np.array([f.pose.C for f in frames])
+    for i in range(len(frames)):
+        d = c - c[i]
+        line = (np.abs(d[:, 0]) < 5) & (np.arange(len(c)) != i)          # lines run north–south
+        for side in (d[:, 1] > 0, d[:, 1] < 0):
+            if (line & side).any():
+                j = int(np.argmin(np.where(line & side, np.abs(d[:, 1]), np.inf)))
+                assert (min(i, j), max(i, j)) in pairs, f"photo {i} is not paired with its neighbour {j}"
 
 
 def test_report_accounts_for_every_cell(result):
