@@ -16,6 +16,7 @@ from aeromap.errors import InputError
 from aeromap.judge import SurveyTruth
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.simulate import SurveySpec, simulate
+from aeromap.terrain import Terrain
 from tests.conftest import shared
 
 #: 30 photos from 60 m over 14 buildings 15–30 m tall: a quarter to half the flight height.
@@ -118,3 +119,16 @@ def test_resume_reads_the_dsm_back_and_bad_options_are_refused(small_survey, tmp
         run_map(small_survey / "images", tmp_path / "quick", MapConfig(mode=Mode.QUICK, dsm=truth / "dsm.tif"))
     with pytest.raises(InputError, match="DSM file not found"):
         run_map(small_survey / "images", tmp_path / "missing", MapConfig(mode=Mode.TRUE, dsm=tmp_path / "no.tif"))
+
+
+def test_without_a_dsm_one_is_matched_from_the_photos(small_survey, tmp_path):
+    truth = small_survey / "truth"
+    report = run_map(small_survey / "images", tmp_path, MapConfig(mode=Mode.TRUE, cameras=truth / "poses.json",
+                                                                  resolution=0.2))
+    stage = report["stages"]["dsm"]
+    assert stage["source"] == "matched from the photos" and stage["pairs_matched"] >= 8
+    matched = Terrain.from_dem(tmp_path / "dsm.tif", report["crs"])
+    true = Terrain.from_dem(truth / "dsm.tif", report["crs"]).sample(matched.grid)
+    error = np.abs(matched.heights - true)
+    assert np.nanmedian(error) < 0.1
+    assert report["occlusion"]["occluded_area_m2"] > 0
