@@ -247,10 +247,7 @@ def match_pair(task: PairTask) -> PairResult:
         return _failed(names, rect)
     grey = [cv2.remap(img, mx, my, cv2.INTER_LINEAR) for img, (mx, my) in zip(images, rect.maps)]
     inside = [_inside(mx, my, cam, task.config.block_size) for (mx, my), cam in zip(rect.maps, cams)]
-    first = match_all(grey[0], grey[1], inside[0], inside[1], rect.disparities, task.config)
-    near = match_near(grey[0], grey[1], inside[0], inside[1], rect.disparities, first, task.config)
-    second = ~np.isfinite(first)
-    disparity = np.where(second, near, first)
+    disparity, second = match(grey[0], grey[1], inside[0], inside[1], rect.disparities, task.config)
     xyz = triangulate(disparity, rect)
     second = second[np.isfinite(disparity)]
     lo, hi = task.z_range
@@ -332,12 +329,14 @@ def _rectify_map(cam: Camera, R_cr: np.ndarray, K: np.ndarray, size: tuple[int, 
 
 
 def match(left: np.ndarray, right: np.ndarray, left_ok: np.ndarray, right_ok: np.ndarray, count: int,
-          config: DsmConfig) -> np.ndarray:
+          config: DsmConfig) -> tuple[np.ndarray, np.ndarray]:
     """Disparities (rows, cols) float32 of the rectified grey ``left`` (right pixel = left column −
     disparity), NaN where unmatched, outside either photo or failing the left-right check: those
-    of :func:`match_all`, and in its holes those of :func:`match_near`."""
+    of :func:`match_all`, and in its holes those of :func:`match_near`; and where the first left
+    holes, (rows, cols) bool (the pixels the second may have filled)."""
     first = match_all(left, right, left_ok, right_ok, count, config)
-    return np.where(np.isfinite(first), first, match_near(left, right, left_ok, right_ok, count, first, config))
+    second = ~np.isfinite(first)
+    return np.where(second, match_near(left, right, left_ok, right_ok, count, first, config), first), second
 
 
 def match_all(left: np.ndarray, right: np.ndarray, left_ok: np.ndarray, right_ok: np.ndarray, count: int,

@@ -298,7 +298,7 @@ def test_matching_drops_what_the_right_photo_cannot_see():
     left, right = background[:, :500].copy(), background[:, 10:510].copy()
     left[50:150, 250:330], right[50:150, 220:300] = block[50:150], block[50:150]
     inside = np.ones(left.shape, bool)
-    d = match(left, right, inside, inside, 64, DsmConfig())
+    d, _ = match(left, right, inside, inside, 64, DsmConfig())
     rows = slice(60, 140)
     assert np.isnan(d[rows, 233:248]).mean() > 0.9              # hidden (a block's width is blurred)
     block_d, ground_d = d[rows, 260:320], d[rows, 100:200]
