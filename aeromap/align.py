@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from aeromap.camera import Pose
-from aeromap.ortho import Frame, project_grid, seen_bounds
+from aeromap.frame import Frame, project_grid, seen_bounds
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 

@@ -195,7 +195,7 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
     \b
     Example:  aeromap simulate-panel /tmp/panel --motion moving && aeromap digits /tmp/panel --polarity bright
     """
-    from aeromap.panel_sim import PanelSpec, write_sequence
+    from aeromap.digits.simulate import PanelSpec, write_sequence
 
     spec = PanelSpec(seed=seed, display=display, motion=motion, digits=n_digits, decimal_point=n_digits > 1,
                      periods=periods, frames_per_period=frames_per_period)
@@ -391,7 +391,7 @@ def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, co
     \b
     Example:  aeromap digits flight.mp4 --json > readings.jsonl
     """
-    from aeromap.digit_sequence import VIDEO_SUFFIXES, frames_of, read_frames, vote
+    from aeromap.digits.sequence import VIDEO_SUFFIXES, frames_of, read_frames, vote
 
     readings = []
     for r in read_frames(frames_of(inputs), mode, polarity, color):
@@ -427,7 +427,7 @@ def tiles(ortho: Path, out: Path, dem, change, ext: str, pmtiles: bool, workers,
     \b
     Example:  aeromap tiles map/orthophoto.tif -o web --dem map/dtm.tif --pmtiles
     """
-    from aeromap.publish import publish
+    from aeromap.web.publish import publish
 
     if not ortho.is_file():
         raise click.ClickException(f"{ortho}: file not found")
@@ -510,7 +510,7 @@ def demo(out: Path, seed: int) -> None:
     click.echo(f"reprojection RMS {report['reprojection_rms_px']:.2f} px; distance from the truth: "
                f"RMSE {offsets.rmse_m:.2f} m over {len(offsets.shifts)} blocks (GPS tags carry 1.5 m noise), "
                f"{offsets.relative_rmse_m * 100:.1f} cm once the datum is removed")
-    from aeromap.publish import publish
+    from aeromap.web.publish import publish
 
     with StageProgress() as bars:
         web = publish(out / "map" / "orthophoto.tif", out / "web", dem=out / "map" / "dtm.tif", progress=bars)

@@ -16,7 +16,7 @@ from shapely.geometry import Polygon, mapping
 
 from aeromap.errors import InputError
 from aeromap.geodesy import geometry_to_lonlat, geometry_to_site, site_crs
-from aeromap.ortho import Frame, border_pixels, ground_points
+from aeromap.frame import Frame, border_pixels, ground_points
 from aeromap.photos import scan
 from aeromap.poses import frames_from_tags, takeoff_height
 

@@ -32,7 +32,7 @@ from scipy import ndimage
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import ReconstructionError
 from aeromap.execute import Executor, SerialExecutor
-from aeromap.ortho import Frame, PhotoCache, border_pixels, footprint, ground_points
+from aeromap.frame import Frame, PhotoCache, border_pixels, footprint, ground_points
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 

@@ -4,7 +4,7 @@ A folder is watched (polled, so SD cards and network shares work too). A photo c
 once its size and modification time stay the same between two polls. Each landed photo is placed
 with its GPS/IMU tags (quick mode) over a DEM or the level plane at the take-off height, and
 projected straight into the web-map tiles of the highest zoom it touches: every tile pixel is
-traced through the terrain into the photo (:func:`aeromap.ortho.project_pixels`) and blended
+traced through the terrain into the photo (:func:`aeromap.frame.project_pixels`) and blended
 with what the tile already holds, the nearer-to-nadir photo winning, feathered across seams as in
 the batch quick-mode mosaic. The parents of the touched tiles are then merged from their four
 children up the pyramid, and ``layers.js`` gets a new version so that an open viewer fetches the
@@ -39,14 +39,14 @@ from rasterio.warp import transform_bounds
 from aeromap.align import SlidingWindow
 from aeromap.errors import IncompletePhotoError, InputError, PhotoError
 from aeromap.geodesy import site_crs
-from aeromap.ortho import Frame, PhotoCache, footprint, project_pixels, reduction_for
+from aeromap.frame import Frame, PhotoCache, footprint, project_pixels, reduction_for
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
 from aeromap.poses import frames_from_tags, takeoff_height
 from aeromap.rasters import atomic_path
 from aeromap.terrain import Terrain
-from aeromap.tiles import TILE, WEB_MERCATOR, parent_from_children, tile_res, tiles_to_cog, zoom_for
-from aeromap.tilestore import LAYER, TileStore, blend, tile_affine
-from aeromap.viewer import Layer, write_layers, write_viewer
+from aeromap.web.tiles import TILE, WEB_MERCATOR, parent_from_children, tile_res, tiles_to_cog, zoom_for
+from aeromap.web.tilestore import LAYER, TileStore, blend, tile_affine
+from aeromap.web.viewer import Layer, write_layers, write_viewer
 
 log = logging.getLogger(__name__)
 

@@ -46,8 +46,8 @@ from skimage import measure
 
 from aeromap.execute import SerialExecutor
 from aeromap.geodesy import geometry_to_lonlat
-from aeromap.ortho import GDAL_CACHE_MB, Frame, PhotoCache, project_grid, reduction_for, seen_bounds
-from aeromap.rasters import CogWriter, Grid, atomic_path
+from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds
+from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid, atomic_path
 from aeromap.terrain import Terrain
 from aeromap.visibility import HeightPyramid, hidden
 
@@ -442,7 +442,7 @@ class BlendConfig:
 
 @dataclass
 class _Scene:
-    """The photos that see the terrain, their :func:`~aeromap.ortho.seen_bounds` and gains (n, 3);
+    """The photos that see the terrain, their :func:`~aeromap.frame.seen_bounds` and gains (n, 3);
     in true-ortho mode the max-height pyramid of the terrain (a DSM) for the blind spots."""
 
     frames: list[Frame]

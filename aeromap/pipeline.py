@@ -29,7 +29,8 @@ from aeromap.errors import AeromapError, InputError
 from aeromap.execute import Executor, make_executor
 from aeromap.geodesy import site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
-from aeromap.ortho import Frame, footprint, orthomosaic, seen_bounds
+from aeromap.frame import Frame, footprint, seen_bounds
+from aeromap.ortho import orthomosaic
 from aeromap.photos import Rejected, scan
 from aeromap.poses import frames_from_file, frames_from_tags, takeoff_height
 from aeromap.project import Project

@@ -18,6 +18,7 @@ from rasterio.vrt import WarpedVRT
 from rasterio.windows import Window
 
 from aeromap.errors import GeoError
+from aeromap.frame import ground_points
 from aeromap.rasters import Grid
 
 
@@ -114,8 +115,6 @@ def ground_displacement(camera, pose, true_pose, z: float, fraction: float = 0.5
     """RMS horizontal distance (m) between where ``pose`` and ``true_pose`` put the ground seen
     through an ``n`` × ``n`` grid of pixels over the central ``fraction`` of the photo,
     on the plane of height ``z``: the map error that a pose error alone causes."""
-    from aeromap.ortho import ground_points
-
     u = (np.linspace(-fraction, fraction, n) / 2 + 0.5) * (camera.width - 1)
     v = (np.linspace(-fraction, fraction, n) / 2 + 0.5) * (camera.height - 1)
     ji = np.array(np.meshgrid(u, v)).reshape(2, -1)

@@ -21,6 +21,9 @@ from rasterio.windows import Window
 
 NODATA_HEIGHT = -9999.0
 
+#: GDAL's block cache while writing mosaics, MB (its default, 5 % of RAM, grows with the mosaic).
+GDAL_CACHE_MB = 256
+
 
 @dataclass(frozen=True)
 class Grid:

@@ -29,7 +29,7 @@ import pycolmap
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import ReconstructionError
 from aeromap.execute import SerialExecutor
-from aeromap.ortho import Frame, footprint
+from aeromap.frame import Frame, footprint
 
 log = logging.getLogger(__name__)
 

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
+from aeromap.frame import Frame, project_grid, seen_bounds
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain, height_at
 
@@ -140,13 +141,10 @@ def hidden(grid: Grid, camera_centre: np.ndarray, dsm: np.ndarray, dsm_grid: Gri
     return out
 
 
-def blind_spot_counts(frames: list, grid: Grid, dsm: Terrain) -> tuple[np.ndarray, np.ndarray]:
+def blind_spot_counts(frames: list[Frame], grid: Grid, dsm: Terrain) -> tuple[np.ndarray, np.ndarray]:
     """Over ``grid`` (the DSM's CRS): how many photos' views cover each pixel, and in how many
     of those the DSM hides the surface there; two (rows, cols) uint8. A pixel is occluded
-    where the second is positive and seen by no photo where both are equal and positive.
-    ``frames``: :class:`aeromap.ortho.Frame` s."""
-    from aeromap.ortho import project_grid, seen_bounds
-
+    where the second is positive and seen by no photo where both are equal and positive."""
     covering, hiding = np.zeros(grid.shape, np.uint8), np.zeros(grid.shape, np.uint8)
     pyramid = HeightPyramid.of(dsm.heights)
     for frame in frames:

@@ -11,7 +11,7 @@ renjith meter crops (``gt.txt``). ssocr (Debian package ``ssocr``), when on the 
 the best single configuration found for these photos (``-d -1 -c digits -T closing 1``); it has
 no decimal point in that configuration, so both tools are also scored on the digits alone.
 
-Synthetic sequences (``aeromap.panel_sim``, 640 × 480): per mode, the share of periods whose
+Synthetic sequences (``aeromap.digits.simulate``, 640 × 480): per mode, the share of periods whose
 voted reading is right and the frames per second of reading alone (rendering not timed; the
 hovering method's decision tree is trained once before).
 """
@@ -29,10 +29,10 @@ from pathlib import Path
 
 import cv2
 
-from aeromap.digit_sequence import FrameReading, SequenceReader, period_accuracy, vote
-from aeromap.digit_skeleton import classifier
-from aeromap.digits import read_image
-from aeromap.panel_sim import PanelSpec, panel_sequence, true_periods
+from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
+from aeromap.digits.skeleton import classifier
+from aeromap.digits.image import read_image
+from aeromap.digits.simulate import PanelSpec, panel_sequence, true_periods
 
 DATA = Path(os.environ.get("AEROMAP_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 SSOCR = ["ssocr", "-d", "-1", "-c", "digits", "-T", "closing", "1"]

@@ -401,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.exit(f"benchmarks/ortho.py: aeromap could not place every photo: {sorted(aero.frames)}")
         crs = aero.crs.to_string()
         if args.extend_dem:
-            from aeromap.ortho import footprint
+            from aeromap.frame import footprint
 
             boxes = np.array([footprint(f, *z_range) for f in aero.frames.values()])
             bounds = (boxes[:, 0].min() - 5, boxes[:, 1].min() - 5, boxes[:, 2].max() + 5, boxes[:, 3].max() + 5)

@@ -54,7 +54,7 @@ def crop(out: str, ortho: str, col: str, row: str, width: str = "1400", height: 
 def digits(out: str, polarity: str, *images: str) -> None:
     """Each image read on its own (``aeromap digits IMAGE --polarity POLARITY``), the display's
     quadrilateral and the reading drawn on it, in a sheet of tiles 320 px wide."""
-    from aeromap.digit_sequence import read_frames
+    from aeromap.digits.sequence import read_frames
 
     tiles = []
     for path in images:

@@ -9,7 +9,7 @@ import pytest
 from aeromap.align import SlidingWindow, block_offsets, coarse_ortho, moved
 from aeromap.camera import load_cameras
 from aeromap.live import LiveConfig, LiveMap
-from aeromap.ortho import Frame, PhotoCache
+from aeromap.frame import Frame, PhotoCache
 from aeromap.quality import bare_ground, measure_offsets
 from aeromap.terrain import Terrain
 

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from aeromap.digit_sequence import read_frames
-from aeromap.digits import _SHAPES, GLYPHS, code_of, read_image
-from aeromap.panel_sim import PanelSpec, panel_sequence
+from aeromap.digits.sequence import read_frames
+from aeromap.digits.image import _SHAPES, GLYPHS, code_of, read_image
+from aeromap.digits.simulate import PanelSpec, panel_sequence
 
 from conftest import shared
 
@@ -69,7 +69,7 @@ def test_gaspump_uncropped_photos_read_at_least_85_percent():
 def test_skeleton_tree_names_held_out_glyphs():
     """The hovering method's classifier on glyphs drawn with other random styles than it was
     trained on (thickness, gaps, slant, scale, offset, blur)."""
-    from aeromap.digit_skeleton import _render, classify
+    from aeromap.digits.skeleton import _render, classify
 
     rng = np.random.default_rng(5)
     shapes = [(code, char) for code, char in GLYPHS.items() if char.isdigit()]

@@ -20,7 +20,7 @@ from aeromap.dsm import (
 )
 from aeromap.errors import ReconstructionError
 from aeromap.execute import ProcessExecutor, SerialExecutor
-from aeromap.ortho import Frame
+from aeromap.frame import Frame
 from aeromap.simulate import SurveySpec, simulate
 from aeromap.terrain import Terrain
 

@@ -19,7 +19,7 @@ from aeromap.cli import main
 from aeromap.live import LiveMap, State
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.quality import measure_offsets
-from aeromap.tiles import decode, parent_from_children, tile_path
+from aeromap.web.tiles import decode, parent_from_children, tile_path
 
 
 def photos(survey: Path) -> list[Path]:

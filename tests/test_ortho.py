@@ -3,7 +3,7 @@ import pytest
 
 from aeromap.camera import Camera, Pose
 from aeromap.geodesy import ypr_to_R_wc
-from aeromap.ortho import Frame, PhotoCache, footprint, project_grid, seen_bounds
+from aeromap.frame import Frame, PhotoCache, footprint, project_grid, seen_bounds
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 

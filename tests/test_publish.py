@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from rasterio.windows import Window
 
 from aeromap.cli import main
-from aeromap.publish import CHANGE_RGBA, SUN_ALTITUDE, SUN_AZIMUTH, hillshade, write_change_overlay, write_hillshade
+from aeromap.web.publish import CHANGE_RGBA, SUN_ALTITUDE, SUN_AZIMUTH, hillshade, write_change_overlay, write_hillshade
 from aeromap.rasters import Grid, write_heights
 from test_tiles import CRS_UTM, LEFT, TOP, cog  # noqa: F401  (the RGBA COG fixture)
 

@@ -9,7 +9,7 @@ import pycolmap
 import pytest
 
 from aeromap.camera import Camera, Pose
-from aeromap.ortho import Frame
+from aeromap.frame import Frame
 from aeromap.sfm import (COLMAP_SHIFT, Prior, _colmap_camera, _pose, feature_reduction, fuse_datum,
                          place_on_datum, select_pairs, to_camera)
 

@@ -14,7 +14,7 @@ from rasterio.vrt import WarpedVRT
 from rasterio.warp import transform
 
 from aeromap.rasters import CogWriter, Grid
-from aeromap.tiles import (TILE, WEB_MERCATOR, TileRenderer, decode, parent_from_children, render_layer,
+from aeromap.web.tiles import (TILE, WEB_MERCATOR, TileRenderer, decode, parent_from_children, render_layer,
                            tile_path, tile_res, tileset_of, write_pmtiles)
 
 CRS_UTM = "EPSG:32632"

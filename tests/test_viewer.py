@@ -1,4 +1,4 @@
-"""The offline tile viewer (aeromap.viewer) in headless Chromium, opened from the file system.
+"""The offline tile viewer (aeromap.web.viewer) in headless Chromium, opened from the file system.
 
 A small tile set is made here (zooms 15–17 over ≈ 1.5 km × 1.5 km, one solid colour per zoom), so
 what the page shows can be told from a screenshot: the colour at the centre is the zoom drawn.
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from aeromap.viewer import Layer, write_layers, write_viewer
+from aeromap.web.viewer import Layer, write_layers, write_viewer
 
 CHROMIUM = Path(os.environ.get("AEROMAP_CHROMIUM", "/usr/bin/chromium"))
 
@@ -308,11 +308,11 @@ def test_layer_switcher(tmp_path, open_viewer):
 
 
 def test_published_orthophoto_is_drawn(tmp_path, open_viewer):
-    """End to end: an orthophoto tiled by aeromap.publish shows in the page, and zooming in
+    """End to end: an orthophoto tiled by aeromap.web.publish shows in the page, and zooming in
     fetches the next level's tiles."""
     import rasterio
 
-    from aeromap.publish import publish
+    from aeromap.web.publish import publish
     from test_tiles import cog as cog_fixture
 
     ortho = cog_fixture.__wrapped__(type("Factory", (), {"mktemp": lambda self, name: tmp_path})())

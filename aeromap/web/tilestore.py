@@ -18,7 +18,7 @@ from numba import njit
 from pyproj import Transformer
 
 from aeromap.rasters import atomic_path
-from aeromap.tiles import TILE, WEB_MERCATOR, decode, tile_path, write_tile
+from aeromap.web.tiles import TILE, WEB_MERCATOR, decode, tile_path, write_tile
 
 LAYER = "ortho"
 

@@ -9,7 +9,7 @@ fixed-size upright image, ``CELL_HEIGHT`` pixels high, with the digit cells wher
 them. From then on each frame is warped by that homography and every segment is sampled where it
 lies; a segment is lit when it is brighter than halfway between its level in the integral (lit)
 and the ground's. The lit segments are compared with the digit templates (the landed method), or
-the cell's ink is named by its skeleton (the hovering method, :mod:`aeromap.digit_skeleton`).
+the cell's ink is named by its skeleton (the hovering method, :mod:`aeromap.digits.skeleton`).
 
 Frames: *image* pixels (x right, y down) of the frame read; *canonical* pixels of the rectified
 row, (0, 0) at its top-left corner, the row's height ``CELL_HEIGHT``.
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from aeromap.digit_skeleton import classify
-from aeromap.digits import GLYPH_BITS, GLYPH_CHARS, SAMPLE_BOXES, Reading
+from aeromap.digits.skeleton import classify
+from aeromap.digits.image import GLYPH_BITS, GLYPH_CHARS, SAMPLE_BOXES, Reading
 
 #: Height of the rectified row in canonical pixels.
 CELL_HEIGHT = 64
@@ -164,7 +164,7 @@ def read_panel(model: PanelModel, image: np.ndarray, method: str = "templates") 
     Each segment is lit when above halfway between its lit level and the ground; no segment lit
     is a blank. ``method`` "templates": the lit segments are matched to the nearest template
     (one segment off is tolerated at half the confidence; more give '?'); "skeleton": the cell's
-    ink (above the same halfway level) is named by its skeleton (:mod:`aeromap.digit_skeleton`).
+    ink (above the same halfway level) is named by its skeleton (:mod:`aeromap.digits.skeleton`).
     """
     warped = warp(model, image)
     text, confidence = "", 1.0

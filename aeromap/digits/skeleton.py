@@ -2,7 +2,7 @@
 
 When the camera moves, segment boxes may sit a little off the segments; the topology of a
 digit's stroke does not: its skeleton's end points, junctions and loops, and where they are.
-Each cell (canonical frame of :mod:`aeromap.digit_static`: upright, ``CELL_HEIGHT`` high) is
+Each cell (canonical frame of :mod:`aeromap.digits.static`: upright, ``CELL_HEIGHT`` high) is
 binarised, thinned (scikit-image), and described by
 
 * the number of end points, junctions and loops (holes: 1 − Euler number of the ink), after
@@ -25,7 +25,7 @@ from skimage.measure import euler_number, label, regionprops
 from skimage.morphology import skeletonize
 from sklearn.tree import DecisionTreeClassifier
 
-from aeromap.digits import GLYPHS
+from aeromap.digits.image import GLYPHS
 
 #: Cells are described at this size (height, width) in pixels.
 SIZE = (48, 28)

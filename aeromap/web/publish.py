@@ -2,7 +2,7 @@
 
 Layers: the orthophoto; a hillshade of the DTM/DSM; the changes of ``aeromap change`` as a red
 overlay. The latter two are first drawn into RGBA Cloud-Optimised GeoTIFFs (window by window,
-with overviews) so that every layer is tiled the same way (:func:`aeromap.tiles.render_layer`).
+with overviews) so that every layer is tiled the same way (:func:`aeromap.web.tiles.render_layer`).
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from rasterio.windows import Window
 
 from aeromap.errors import InputError
 from aeromap.rasters import CogWriter, Grid
-from aeromap.tiles import EQUATOR, render_layer, tileset_of, write_pmtiles
-from aeromap.viewer import Layer, write_viewer
+from aeromap.web.tiles import EQUATOR, render_layer, tileset_of, write_pmtiles
+from aeromap.web.viewer import Layer, write_viewer
 
 #: Sun for the hillshade: from the north-west, 45° above the horizon.
 SUN_AZIMUTH, SUN_ALTITUDE = 315.0, 45.0

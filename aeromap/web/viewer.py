@@ -29,7 +29,7 @@ from aeromap.errors import InputError
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
-#: Folder names of the viewer's static files inside the package and in the output folder.
+#: The folder of the viewer's static files in the output folder (``aeromap/web/static/`` in the package).
 STATIC_DIR = "viewer"
 #: Tile file extensions the viewer accepts.
 TILE_EXTENSIONS = ("png", "webp", "jpg")
@@ -111,7 +111,7 @@ def layers_script(layers: list[Layer], live: bool = False, version: int = 0) -> 
     head = json.dumps({"version": int(version), "live": bool(live)})[:-1]
     entries = ",\n".join("  " + json.dumps(layer.config()) for layer in layers)
     body = f'{head}, "layers": [\n{entries}\n]}}' if layers else f'{head}, "layers": []}}'
-    return f"// aeromap viewer configuration, written by aeromap.viewer.write_layers\naeromapLayers({body});\n"
+    return f"// aeromap viewer configuration, written by aeromap.web.viewer.write_layers\naeromapLayers({body});\n"
 
 
 def write_layers(out: Path, layers: list[Layer], live: bool = False, version: int = 0) -> None:
@@ -138,7 +138,7 @@ def write_viewer(out: Path, layers: list[Layer], title: str = "aeromap", live: b
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _copy_tree(resources.files("aeromap").joinpath(STATIC_DIR), out / STATIC_DIR)
+    _copy_tree(resources.files("aeromap.web").joinpath("static"), out / STATIC_DIR)
     write_layers(out, layers, live=live, version=version)
     index = out / "index.html"
     index.write_text(_INDEX_HTML.format(title=html.escape(title)), encoding="utf-8")

@@ -1,13 +1,13 @@
 """Reading a seven-segment display across the frames of a sequence, and voting over periods.
 
 A drone watching a panel sees the same reading for many frames, then a new one. The panel's
-face is found in each frame (:mod:`aeromap.digit_face`) and the frame rectified into the face's
+face is found in each frame (:mod:`aeromap.digits.face`) and the frame rectified into the face's
 own frame, where the digits stay put: landed (``static``, the first corners kept) or hovering
 (``moving``, the corners followed frame by frame through drift and rolling-shutter wobble). There
 the last frames are integrated (the brightest value per pixel, ink made bright), so that segments
 dark in one frame (LED multiplexing, flicker) are lit; once the integral of all frames shows an
 '8' in every digit cell, the layout is learnt once and each frame is read by templates
-(:mod:`aeromap.digit_static`); until then the integrated frames are read on their own
+(:mod:`aeromap.digits.static`); until then the integrated frames are read on their own
 (:func:`aeromap.digits.read_image`).
 
 The per-frame readings are then smoothed by a sliding majority vote and cut into *periods*: runs
@@ -25,9 +25,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aeromap.digit_face import face_homography, face_size, find_faces, rectify
-from aeromap.digit_static import PanelModel, fit_panel, read_panel
-from aeromap.digits import Reading, read_image
+from aeromap.digits.face import face_homography, face_size, find_faces, rectify
+from aeromap.digits.static import PanelModel, fit_panel, read_panel
+from aeromap.digits.image import Reading, read_image
 from aeromap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -131,15 +131,15 @@ class SequenceReader:
     """Reads frame after frame, keeping what the previous frames taught: where the display's
     face is, and once the frames integrated in the face's frame show every segment, its layout.
 
-    With a face found (:mod:`aeromap.digit_face`), each frame is rectified into the face frame,
+    With a face found (:mod:`aeromap.digits.face`), each frame is rectified into the face frame,
     where the display stays put whether the camera is still or hovering; the last frames are
     integrated there (segments dark in one frame are lit in another) and read
     (:func:`aeromap.digits.read_image`) until the integral of all frames shows an '8' in every
-    cell; from then on each cell is read through that layout (:mod:`aeromap.digit_static`).
+    cell; from then on each cell is read through that layout (:mod:`aeromap.digits.static`).
 
     ``mode`` "static" (landed) keeps the face's first corners and reads cells by templates;
     "moving" (hovering) follows the corners frame by frame and reads cells by their skeleton
-    (:mod:`aeromap.digit_skeleton`); "auto" is static until the face moves by more than 2 % of
+    (:mod:`aeromap.digits.skeleton`); "auto" is static until the face moves by more than 2 % of
     the frame. Without a face (a crop of a display, no panel around it), frames are read whole.
     ``polarity`` as in :func:`aeromap.digits.read_image`, and the face is sought only when it
     is known; ``color``: an LED colour of :data:`HUES`, "any" or "auto": LED segments (bright
