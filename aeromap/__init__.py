@@ -2,7 +2,13 @@
 
 import logging
 
-from aeromap.errors import AeromapError, GeoError, InputError, PhotoError, ReconstructionError
+from aeromap.errors import (
+    AeromapError,
+    GeoError,
+    InputError,
+    PhotoError,
+    ReconstructionError,
+)
 
 __version__ = "0.1.0"
 

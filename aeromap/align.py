@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from aeromap.camera import Pose
-from aeromap.frame import Frame, project_grid, seen_bounds
+from aeromap.frame import Frame, gsd, project_grid, seen_bounds
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 
@@ -55,8 +55,7 @@ def coarse_ortho(frame: Frame, image: np.ndarray, terrain: Terrain, res: float) 
     """The photo (RGB, as stored) orthorectified in grey at ``res`` on a grid snapped to
     multiples of ``res``, from a copy of the photo reduced to about two pixels per output pixel."""
     grid = Grid.covering(terrain.grid.crs, seen_bounds(frame, terrain), res)
-    gsd = (frame.pose.C[2] - terrain.z_range[0]) / frame.camera.fx
-    scale = min(1.0, 2.0 * gsd / res)
+    scale = min(1.0, 2.0 * gsd(frame, terrain) / res)
     small = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else image
     map_x, map_y, score = project_grid(frame, grid, terrain, frame.camera.scaled(small.shape[1] / frame.camera.width))
     grey = cv2.remap(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)

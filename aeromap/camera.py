@@ -10,13 +10,14 @@ import enum
 import json
 import logging
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 from numba import njit
 
 from aeromap.errors import InputError
-from aeromap.rasters import atomic_path
+from aeromap.files import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +128,11 @@ class Camera:
             raise InputError(f"invalid camera size or focal length: {self}")
         object.__setattr__(self, "model", CameraModel(self.model))
 
+    def gsd(self, height: float) -> float:
+        """Ground sample distance (m per pixel) at the image centre of a camera looking straight
+        down from ``height`` metres above level ground: the one definition aeromap uses."""
+        return height / self.fx
+
     @property
     def K(self) -> np.ndarray:
         """The 3 × 3 camera matrix."""
@@ -184,7 +190,7 @@ class Camera:
             s = np.where(theta_d > 1e-12, np.sin(theta) / theta_d, 1.0)
         return np.vstack([xd * s, yd * s, np.cos(theta)])
 
-    def scaled(self, factor: float) -> "Camera":
+    def scaled(self, factor: float) -> Camera:
         """The same camera for the photo resized by ``factor`` (pixel centres kept)."""
         return replace(
             self, width=round(self.width * factor), height=round(self.height * factor),
@@ -201,7 +207,7 @@ class Camera:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Camera":
+    def from_dict(cls, data: dict) -> Camera:
         known = {f for f in cls.__dataclass_fields__}
         unknown = set(data) - known
         if unknown:
@@ -217,7 +223,7 @@ class Camera:
         focal_35mm: float | None = None,
         model_name: str | None = None,
         focal_plane_x_res_per_mm: float | None = None,
-    ) -> "Camera":
+    ) -> Camera:
         """A distortion-free camera from EXIF focal length tags (principal point at the centre).
 
         The focal length in pixels comes from, in order: the 35 mm equivalent (36 mm across the
@@ -253,7 +259,7 @@ def save_cameras(path, crs: str, frames: list[tuple[str, Camera, Pose]]) -> None
 def load_cameras(path) -> tuple[str, dict[str, tuple[Camera, Pose]]]:
     """Read ``cameras.json``: the CRS string and ``{image name: (camera, pose)}``."""
     try:
-        data = json.loads(open(path).read())
+        data = json.loads(Path(path).read_text())
         frames = {
             item["image"]: (
                 Camera.from_dict(item["camera"]),

@@ -45,8 +45,8 @@ from sklearn.cluster import KMeans
 from sklearn.decomposition import PCA
 
 from aeromap.errors import InputError
+from aeromap.files import atomic_path
 from aeromap.geodesy import geometry_to_lonlat
-from aeromap.rasters import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -259,7 +259,7 @@ class Classifier:
     h: int
 
     @classmethod
-    def fit(cls, diffs: list[np.ndarray], config: ChangeConfig, seed: int = 0) -> "Classifier":
+    def fit(cls, diffs: list[np.ndarray], config: ChangeConfig, seed: int = 0) -> Classifier:
         h = config.h
         rng = np.random.default_rng(seed)
         blocks = np.vstack([d[: d.shape[0] // h * h, : d.shape[1] // h * h]

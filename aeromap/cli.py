@@ -14,7 +14,14 @@ from pathlib import Path
 import click
 from rich.console import Console
 from rich.logging import RichHandler
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from aeromap import __version__
@@ -33,7 +40,7 @@ def friendly_errors(command):
         except AeromapError as exc:
             raise click.ClickException(str(exc)) from exc
         except KeyboardInterrupt:
-            raise click.ClickException("interrupted; finished stages are kept in the output folder")
+            raise click.ClickException("interrupted; finished stages are kept in the output folder") from None
         except OSError as exc:
             raise click.ClickException(f"{exc.filename or ''}: {exc.strerror or exc}") from exc
 
@@ -380,7 +387,8 @@ def coverage(folder: Path, out, area, ground_height) -> None:
 @click.option("--polarity", type=click.Choice(["auto", "dark", "bright"]), default="auto", show_default=True,
               help="dark: LCD (dark segments on light); bright: LED.")
 @click.option("--color", default="auto", show_default=True,
-              help="LED colour (red, orange, yellow, green, cyan, blue, magenta), any (brightest channel) or auto (any for --polarity bright, else grey levels).")
+              help="LED colour (red, orange, yellow, green, cyan, blue, magenta), any (brightest channel) "
+                   "or auto (any for --polarity bright, else grey levels).")
 @friendly_errors
 def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, color: str) -> None:
     """Read seven-segment displays in images, folders of frames or videos.
@@ -500,7 +508,8 @@ def demo(out: Path, seed: int) -> None:
     """
     from aeromap.pipeline import MapConfig, run_map
     from aeromap.quality import measure_offsets
-    from aeromap.simulate import SurveySpec, simulate as render
+    from aeromap.simulate import SurveySpec
+    from aeromap.simulate import simulate as render
 
     with StageProgress() as bars:
         render(out, SurveySpec(seed=seed), progress=lambda i, n: bars("render", i, n))

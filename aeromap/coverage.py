@@ -15,8 +15,8 @@ import shapely
 from shapely.geometry import Polygon, mapping
 
 from aeromap.errors import InputError
-from aeromap.geodesy import geometry_to_lonlat, geometry_to_site, site_crs
 from aeromap.frame import Frame, border_pixels, ground_points
+from aeromap.geodesy import crs_name, geometry_to_lonlat, geometry_to_site, site_crs
 from aeromap.photos import scan
 from aeromap.poses import frames_from_tags, takeoff_height
 
@@ -84,10 +84,10 @@ def check_coverage(photos_dir, ground_height: float | None = None, area_lonlat=N
     frames = frames_from_tags(found.photos, crs, takeoff, [])
     footprints = [footprint_polygon(f, z) for f in frames]
     overlaps = _neighbour_overlaps(frames, footprints)
-    photos = [PhotoCoverage(f.name, fp, (f.pose.C[2] - z) / f.camera.fx, front, side)
+    photos = [PhotoCoverage(f.name, fp, f.camera.gsd(f.pose.C[2] - z), front, side)
               for f, fp, (front, side) in zip(frames, footprints, overlaps)]
     area = geometry_to_site(area_lonlat, crs) if area_lonlat is not None else None
-    return photos, coverage_gaps(footprints, area), f"EPSG:{crs.to_epsg()}"
+    return photos, coverage_gaps(footprints, area), crs_name(crs)
 
 
 def coverage_geojson(photos: list[PhotoCoverage], gaps: list[Polygon], crs: str) -> dict:

@@ -32,7 +32,14 @@ from scipy import ndimage
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import ReconstructionError
 from aeromap.execute import Executor, SerialExecutor
-from aeromap.frame import Frame, PhotoCache, border_pixels, footprint, ground_points
+from aeromap.frame import (
+    Frame,
+    PhotoCache,
+    border_pixels,
+    footprint,
+    ground_points,
+    median_gsd,
+)
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 
@@ -165,9 +172,7 @@ def dsm_from_photos(frames: list[Frame], terrain: Terrain, bounds: tuple[float, 
 
 def _default_res(frames: list[Frame], terrain: Terrain, config: DsmConfig) -> float:
     """``config.res_per_gsd`` × the photos' median ground sample distance, to the centimetre."""
-    ground = float(np.nanmedian(terrain.heights))
-    gsd = float(np.median([(f.pose.C[2] - ground) / f.camera.fx for f in frames]))
-    return max(round(config.res_per_gsd * gsd, 2), 0.01)
+    return max(round(config.res_per_gsd * median_gsd(frames, terrain), 2), 0.01)
 
 
 def search_heights(frame: Frame, terrain: Terrain, config: DsmConfig) -> tuple[float, float]:

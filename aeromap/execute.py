@@ -188,7 +188,7 @@ def _share_threads(threads: int) -> None:
     N workers running parallel kernels do not start N × cores threads."""
     env = _thread_env(threads)
     if "numba" in sys.modules:                      # preloaded by the fork server: its thread pool
-        import numba                                # size is fixed (changing the variable now makes
+        import numba  # size is fixed (changing the variable now makes
         env.pop("NUMBA_NUM_THREADS")                # numba refuse to launch), only the share is set
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     os.environ.update(env)                          # for libraries not imported yet
@@ -241,7 +241,7 @@ class DaskExecutor(Executor):
 
     def __init__(self, address: str | None = None, *, workers: int | None = None,
                  timeout: float = CONNECT_TIMEOUT):
-        from distributed import Client, LocalCluster   # only paid for when asked for
+        from distributed import Client, LocalCluster  # only paid for when asked for
 
         self._cluster = None
         if address is None:

@@ -66,7 +66,8 @@ def backproject(model: int, cam: np.ndarray, d: np.ndarray, R_cw: np.ndarray, C:
     cx, cy, width, height, max r² of normalised rays). Points are projected exactly on a lattice
     every ``step`` pixels, starting ``offset`` = (rows, cols) before the window so that every
     window of a grid shares one lattice, and interpolated bilinearly in between; cells with
-    some invalid corners are projected pixel by pixel, cells with none valid are left unseen. Writes ``map_x``, ``map_y`` (rows, cols) float32 photo pixel coordinates
+    some invalid corners are projected pixel by pixel, cells with none valid are left unseen.
+    Writes ``map_x``, ``map_y`` (rows, cols) float32 photo pixel coordinates
     and ``score`` = tan(off-nadir angle), ``inf`` where the photo does not see the point.
     """
     rows, cols = map_x.shape
@@ -241,6 +242,17 @@ class PhotoCache:
         while sum(i.nbytes for i in self._items.values()) > self.budget and len(self._items) > 1:
             self._items.popitem(last=False)
         return image
+
+
+def gsd(frame: Frame, terrain: Terrain) -> float:
+    """The photo's ground sample distance (m per pixel) over the terrain's
+    :attr:`~aeromap.terrain.Terrain.ground_height`."""
+    return frame.camera.gsd(frame.pose.C[2] - terrain.ground_height)
+
+
+def median_gsd(frames: list[Frame], terrain: Terrain) -> float:
+    """The photos' median :func:`gsd` over the terrain."""
+    return float(np.median([gsd(f, terrain) for f in frames]))
 
 
 def reduction_for(res: float, gsd: float) -> int:

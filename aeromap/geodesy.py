@@ -28,6 +28,13 @@ def utm_crs(lat: float, lon: float) -> CRS:
     return CRS.from_epsg((32600 if lat >= 0 else 32700) + zone)
 
 
+def crs_name(crs) -> str:
+    """How aeromap writes a CRS in its JSON files: ``EPSG:<code>``, or its WKT if it has no code."""
+    crs = CRS.from_user_input(crs)
+    code = crs.to_epsg()
+    return f"EPSG:{code}" if code else crs.to_wkt()
+
+
 def site_crs(lat: np.ndarray, lon: np.ndarray) -> CRS:
     """The survey's CRS: the UTM zone of the mean position of all photos."""
     lat, lon = np.asarray(lat, float), np.asarray(lon, float)

@@ -111,7 +111,7 @@ class SurveyTruth:
     roofs: np.ndarray
 
     @classmethod
-    def on(cls, survey: Path, ortho: Path) -> "SurveyTruth":
+    def on(cls, survey: Path, ortho: Path) -> SurveyTruth:
         """The truth of the survey folder ``survey`` (:func:`aeromap.simulate.simulate`) on the
         grid of the orthophoto ``ortho``."""
         truth = survey / "truth"

@@ -31,20 +31,34 @@ from pathlib import Path
 
 import cv2
 import morecantile
-import numpy as np
 import numba
+import numpy as np
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
 from aeromap.align import SlidingWindow
 from aeromap.errors import IncompletePhotoError, InputError, PhotoError
-from aeromap.geodesy import site_crs
-from aeromap.frame import Frame, PhotoCache, footprint, project_pixels, reduction_for
+from aeromap.files import atomic_path
+from aeromap.frame import (
+    Frame,
+    PhotoCache,
+    footprint,
+    gsd,
+    project_pixels,
+    reduction_for,
+)
+from aeromap.geodesy import crs_name, site_crs
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
 from aeromap.poses import frames_from_tags, takeoff_height
-from aeromap.rasters import atomic_path
 from aeromap.terrain import Terrain
-from aeromap.web.tiles import TILE, WEB_MERCATOR, parent_from_children, tile_res, tiles_to_cog, zoom_for
+from aeromap.web.tiles import (
+    TILE,
+    WEB_MERCATOR,
+    parent_from_children,
+    tile_res,
+    tiles_to_cog,
+    zoom_for,
+)
 from aeromap.web.tilestore import LAYER, TileStore, blend, tile_affine
 from aeromap.web.viewer import Layer, write_layers, write_viewer
 
@@ -97,7 +111,7 @@ class State:
     version: int = 0
 
     @classmethod
-    def load(cls, path: Path) -> "State":
+    def load(cls, path: Path) -> State:
         if not path.is_file():
             return cls()
         data = json.loads(path.read_text())
@@ -162,8 +176,7 @@ class LiveMap:
     def _refine(self, frame: Frame, image: np.ndarray) -> tuple[Frame, dict]:
         """The frame shifted onto the photos mapped just before it (see :mod:`aeromap.align`)."""
         terrain = self.terrain(self.state.site.crs, frame, self.state.site.plane_height)
-        gsd = (frame.pose.C[2] - terrain.z_range[0]) / frame.camera.fx
-        return self._window.align(frame, image, terrain, gsd)
+        return self._window.align(frame, image, terrain, gsd(frame, terrain))
 
     def _reject(self, path: Path, stamp: tuple[int, int], exc: Exception) -> dict:
         """Record a photo that cannot be used (it is tried again only if the file changes)."""
@@ -194,13 +207,13 @@ class LiveMap:
         if plane is None and self.config.dem is None:
             raise InputError(f"{photo.name}: no relative altitude, so the ground height is unknown: "
                              "give --dem FILE or --ground-height METRES")
-        epsg = f"EPSG:{crs.to_epsg()}"
+        epsg = crs_name(crs)
         frame = frames_from_tags([photo], crs, takeoff, [])[0]
-        ground = plane if plane is not None else float(np.nanmedian(self.terrain(epsg, frame, plane).heights))
-        gsd = (frame.pose.C[2] - ground) / frame.camera.fx
-        if gsd <= 0:
-            raise InputError(f"{photo.name}: the camera is not above the ground ({ground:.1f} m)")
-        zoom = self.config.zoom if self.config.zoom is not None else zoom_for(gsd, photo.lat)
+        terrain = self.terrain(epsg, frame, plane)
+        photo_gsd = gsd(frame, terrain)
+        if photo_gsd <= 0:
+            raise InputError(f"{photo.name}: the camera is not above the ground ({terrain.ground_height:.1f} m)")
+        zoom = self.config.zoom if self.config.zoom is not None else zoom_for(photo_gsd, photo.lat)
         return Site(epsg, takeoff, plane, zoom)
 
     def terrain(self, crs: str, frame: Frame, plane: float | None) -> Terrain:
@@ -219,7 +232,7 @@ class LiveMap:
         to_site = Transformer.from_crs("EPSG:3857", site.crs, always_xy=True)
         lat = (lon_lat[1] + lon_lat[3]) / 2
         res = tile_res(site.zoom, lat)
-        reduction = reduction_for(res, (frame.pose.C[2] - terrain.z_range[0]) / frame.camera.fx)
+        reduction = reduction_for(res, gsd(frame, terrain))
         if reduction > 1:
             image = cv2.resize(image, None, fx=1 / reduction, fy=1 / reduction, interpolation=cv2.INTER_AREA)
         camera = frame.camera.scaled(image.shape[1] / frame.camera.width)

@@ -45,9 +45,10 @@ from rasterio.windows import Window
 from skimage import measure
 
 from aeromap.execute import SerialExecutor
-from aeromap.geodesy import geometry_to_lonlat
+from aeromap.files import atomic_path
 from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds
-from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid, atomic_path
+from aeromap.geodesy import geometry_to_lonlat
+from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid
 from aeromap.terrain import Terrain
 from aeromap.visibility import HeightPyramid, hidden
 

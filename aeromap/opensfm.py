@@ -14,11 +14,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from pyproj import CRS, Transformer
+from pyproj import Transformer
 
 from aeromap.camera import Camera, Pose
 from aeromap.errors import InputError
-from aeromap.geodesy import utm_crs
+from aeromap.geodesy import crs_name, utm_crs
 
 
 def is_reconstruction(path: Path) -> bool:
@@ -80,4 +80,4 @@ def read_reconstruction(path: str | Path) -> tuple[str, dict[str, tuple[Camera, 
         C_topo = -R_cw.T @ np.asarray(shot["translation"], float)
         C = np.array(to_site.transform(*C_topo))
         frames[name] = (cameras[shot["camera"]], Pose(C, _enu_to_site(to_site, C_topo, C) @ R_cw.T))
-    return f"EPSG:{CRS(crs).to_epsg()}", frames
+    return crs_name(crs), frames

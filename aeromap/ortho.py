@@ -17,8 +17,9 @@ import numpy as np
 import rasterio
 
 from aeromap.errors import InputError, PhotoError
+from aeromap.files import atomic_path
 from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds
-from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid, atomic_path, open_rgba
+from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid, open_rgba
 from aeromap.terrain import Terrain
 
 

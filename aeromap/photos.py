@@ -29,7 +29,7 @@ from typing import Any
 from PIL import Image, UnidentifiedImageError
 
 from aeromap.camera import Camera
-from aeromap.errors import InputError, IncompletePhotoError, PhotoError
+from aeromap.errors import IncompletePhotoError, InputError, PhotoError
 
 log = logging.getLogger(__name__)
 

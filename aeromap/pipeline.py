@@ -27,14 +27,15 @@ from aeromap.camera import load_cameras, save_cameras
 from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError
 from aeromap.execute import Executor, make_executor
-from aeromap.geodesy import site_crs
+from aeromap.files import atomic_path
+from aeromap.frame import Frame, footprint, median_gsd, seen_bounds
+from aeromap.geodesy import crs_name, site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
-from aeromap.frame import Frame, footprint, seen_bounds
 from aeromap.ortho import orthomosaic
 from aeromap.photos import Rejected, scan
 from aeromap.poses import frames_from_file, frames_from_tags, takeoff_height
 from aeromap.project import Project
-from aeromap.rasters import Grid, atomic_path, write_heights
+from aeromap.rasters import Grid, write_heights
 from aeromap.sfm import Prior, SfmConfig, reconstruct
 from aeromap.terrain import Terrain, fit_dtm
 
@@ -140,7 +141,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
         if not frames:
             raise InputError(f"{photos_dir}: no photo could be placed ({len(rejected)} rejected)")
         info.update(frames=len(frames), source=str(config.cameras or "tags"))
-    epsg = f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.to_wkt()
+    epsg = crs_name(crs)
 
     points, rms = None, None
     if config.mode is not Mode.QUICK and config.cameras is None:
@@ -185,7 +186,8 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
 
 
 def _adjust(project: Project, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
-            executor: Executor, epsg: str, takeoff: float | None, progress: Progress | None) -> tuple[list[Frame], np.ndarray, dict]:
+            executor: Executor, epsg: str, takeoff: float | None,
+            progress: Progress | None) -> tuple[list[Frame], np.ndarray, dict]:
     """The ``sfm`` stage: adjusted frames, sparse points (3, N) and the stage's report."""
     if project.finished("sfm"):
         _, known = load_cameras(project.cameras)
@@ -262,8 +264,7 @@ def output_grid(frames: list[Frame], terrain: Terrain, resolution: float | None)
     if not len(boxes):
         raise InputError("the terrain does not cover the photos (check the DEM's extent and CRS)")
     bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
-    z = float(np.nanmedian(terrain.heights))
-    gsd = float(np.median([(f.pose.C[2] - z) / f.camera.fx for f in frames]))
+    gsd = median_gsd(frames, terrain)
     if gsd <= 0:
-        raise InputError(f"the cameras are not above the terrain (terrain at {z:.1f} m)")
+        raise InputError(f"the cameras are not above the terrain (terrain at {terrain.ground_height:.1f} m)")
     return Grid.covering(terrain.grid.crs, bounds, resolution or float(f"{gsd:.2g}")), gsd

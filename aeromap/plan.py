@@ -20,11 +20,26 @@ import numpy as np
 import shapely
 from pyproj import CRS
 from shapely import affinity
-from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box, mapping, shape
+from shapely.geometry import (
+    LineString,
+    MultiPolygon,
+    Point,
+    Polygon,
+    box,
+    mapping,
+    shape,
+)
 
+from aeromap.camera import Camera
 from aeromap.errors import InputError
-from aeromap.geodesy import geometry_to_site, grid_convergence, utm_crs, world_to_lla
-from aeromap.rasters import atomic_path
+from aeromap.files import atomic_path
+from aeromap.geodesy import (
+    crs_name,
+    geometry_to_site,
+    grid_convergence,
+    utm_crs,
+    world_to_lla,
+)
 
 #: Known drone cameras: sensor width (mm), focal length (mm), image width × height (px).
 CAMERAS = {
@@ -49,20 +64,26 @@ class CameraSpec:
     height: int
 
     @classmethod
-    def from_model(cls, name: str) -> "CameraSpec":
+    def from_model(cls, name: str) -> CameraSpec:
         key = name.strip().upper()
         if key not in CAMERAS:
             raise InputError(f"unknown camera {name!r}; known: {', '.join(sorted(CAMERAS))} "
                              "(or give --sensor, --focal and --image)")
         return cls(*CAMERAS[key])
 
+    @property
+    def camera(self) -> Camera:
+        """The pinhole camera in pixels: focal length = focal_mm / pixel pitch."""
+        f = self.focal_mm * self.width / self.sensor_width_mm
+        return Camera(self.width, self.height, f, f, (self.width - 1) / 2, (self.height - 1) / 2)
+
     def gsd(self, altitude: float) -> float:
         """Ground sample distance (m/px) at ``altitude`` metres above ground."""
-        return altitude * self.sensor_width_mm / (self.focal_mm * self.width)
+        return self.camera.gsd(altitude)
 
     def altitude_for(self, gsd: float) -> float:
         """Height above ground (m) that gives ``gsd`` m/px."""
-        return gsd * self.focal_mm * self.width / self.sensor_width_mm
+        return gsd / self.camera.gsd(1.0)
 
     def footprint(self, altitude: float) -> tuple[float, float]:
         """Ground footprint (across = image width, along = image height) in metres, looking down."""
@@ -139,7 +160,7 @@ class Plan:
     def summary(self) -> dict:
         distance = sum(route_length(self, f) for f in self.flights)
         return {
-            "crs": f"EPSG:{self.crs.to_epsg()}", "area_m2": round(self.area.area, 1), "gsd_cm": round(self.gsd * 100, 3),
+            "crs": crs_name(self.crs), "area_m2": round(self.area.area, 1), "gsd_cm": round(self.gsd * 100, 3),
             "altitude_m": round(self.spec.altitude, 2),
             "footprint_m": [round(v, 2) for v in self.footprint],
             "line_spacing_m": round(self.line_spacing, 2), "photo_spacing_m": round(self.photo_spacing, 2),

@@ -9,9 +9,9 @@ from pyproj import CRS
 
 from aeromap.camera import Pose, load_cameras
 from aeromap.errors import InputError
+from aeromap.frame import Frame
 from aeromap.geodesy import grid_convergence, lla_to_world, ypr_to_R_wc
 from aeromap.opensfm import is_reconstruction, read_reconstruction
-from aeromap.frame import Frame
 from aeromap.photos import Photo, Rejected
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import psutil
 
-from aeromap.rasters import atomic_path
+from aeromap.files import atomic_path
 
 log = logging.getLogger(__name__)
 

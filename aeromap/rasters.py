@@ -5,9 +5,7 @@ All writes go to a temporary name first and are renamed when complete (atomic ar
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +16,7 @@ from rasterio.shutil import copy as rio_copy
 from rasterio.transform import Affine
 from rasterio.windows import Window
 
+from aeromap.files import atomic_path, temporary_path
 
 NODATA_HEIGHT = -9999.0
 
@@ -36,7 +35,7 @@ class Grid:
     shape: tuple[int, int]
 
     @classmethod
-    def covering(cls, crs, bounds: tuple[float, float, float, float], res: float) -> "Grid":
+    def covering(cls, crs, bounds: tuple[float, float, float, float], res: float) -> Grid:
         """The grid of pixel size ``res`` snapped to multiples of ``res`` covering ``(w, s, e, n)``."""
         w, s, e, n = bounds
         left, top = np.floor(w / res) * res, np.ceil(n / res) * res
@@ -53,7 +52,7 @@ class Grid:
         rows, cols = self.shape
         return (self.left, self.top - rows * self.res, self.left + cols * self.res, self.top)
 
-    def window_grid(self, window: Window) -> "Grid":
+    def window_grid(self, window: Window) -> Grid:
         """The sub-grid covered by ``window``."""
         return Grid(
             self.crs, self.left + window.col_off * self.res, self.top - window.row_off * self.res,
@@ -69,7 +68,7 @@ class Grid:
         r1 = min(int(np.ceil((self.top - s) / self.res)), self.shape[0])
         return (slice(r0, r1), slice(c0, c1)) if r1 > r0 and c1 > c0 else None
 
-    def part(self, rows: slice, cols: slice) -> "Grid":
+    def part(self, rows: slice, cols: slice) -> Grid:
         """The sub-grid of the given row and column slices."""
         return self.window_grid(Window(cols.start, rows.start, cols.stop - cols.start, rows.stop - rows.start))
 
@@ -88,33 +87,15 @@ class Grid:
         return e, n
 
 
-def temporary_path(path: Path) -> Path:
-    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-
-
-@contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_path(path)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_heights(path, heights: np.ndarray, grid: Grid) -> None:
     """Write a (rows, cols) float height raster (NaN → nodata) as a tiled, compressed GeoTIFF."""
     data = np.where(np.isfinite(heights), heights, NODATA_HEIGHT).astype(np.float32)
-    with atomic_path(path) as tmp:
-        with rasterio.open(
-            tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=1,
-            dtype="float32", crs=grid.crs, transform=grid.transform, nodata=NODATA_HEIGHT,
-            tiled=True, blockxsize=256, blockysize=256, compress="deflate", predictor=3,
-        ) as dst:
-            dst.write(data, 1)
+    with atomic_path(path) as tmp, rasterio.open(
+        tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=1,
+        dtype="float32", crs=grid.crs, transform=grid.transform, nodata=NODATA_HEIGHT,
+        tiled=True, blockxsize=256, blockysize=256, compress="deflate", predictor=3,
+    ) as dst:
+        dst.write(data, 1)
 
 
 def write_rgb(path, rgb: np.ndarray, grid: Grid) -> None:
@@ -169,7 +150,7 @@ class CogWriter:
         finally:
             self._tmp.unlink(missing_ok=True)
 
-    def __enter__(self) -> "CogWriter":
+    def __enter__(self) -> CogWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

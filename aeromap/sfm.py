@@ -72,7 +72,7 @@ class Prior:
     sigma_attitude: float | None
 
     @classmethod
-    def of(cls, photo, config: SfmConfig) -> "Prior":
+    def of(cls, photo, config: SfmConfig) -> Prior:
         """The prior of a :class:`~aeromap.photos.Photo`: barometric heights where it has them."""
         return cls(config.gps_sigma_h, config.baro_sigma if photo.relative_alt is not None else config.gps_sigma_v,
                    config.attitude_sigma if photo.gimbal is not None else None)

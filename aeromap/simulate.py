@@ -24,7 +24,14 @@ from numba import njit, prange
 from PIL import Image
 
 from aeromap.camera import Camera, Pose, save_cameras
-from aeromap.geodesy import grid_convergence, lla_to_world, utm_crs, world_to_lla, ypr_to_R_wc
+from aeromap.geodesy import (
+    crs_name,
+    grid_convergence,
+    lla_to_world,
+    utm_crs,
+    world_to_lla,
+    ypr_to_R_wc,
+)
 from aeromap.rasters import Grid, write_heights, write_rgb
 
 log = logging.getLogger(__name__)
@@ -73,11 +80,12 @@ class SurveySpec:
     def footprint(self) -> tuple[float, float]:
         """Ground footprint (across track = image width, along track = image height) at altitude."""
         cam = self.camera
-        return self.altitude * cam.width / cam.fx, self.altitude * cam.height / cam.fy
+        return self.gsd * cam.width, self.gsd * cam.height
 
     @property
     def gsd(self) -> float:
-        return self.altitude / self.camera.fx
+        """At the take-off plane."""
+        return self.camera.gsd(self.altitude)
 
 
 #: DSM cells per block of the ray-caster's max-height grid.
@@ -472,7 +480,7 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
         write_photo(out / "images" / shot.name, image, shot, spec)
         if progress:
             progress(i + 1, len(shots))
-    epsg = f"EPSG:{crs.to_epsg()}"
+    epsg = crs_name(crs)
     save_cameras(out / "truth" / "poses.json", epsg, [(s.name, camera, s.pose) for s in shots])
     write_heights(out / "truth" / "dsm.tif", scene.dsm, scene.dsm_grid)
     write_heights(out / "truth" / "dtm.tif", scene.dtm, scene.dsm_grid)

@@ -19,7 +19,6 @@ import math
 import os
 import re
 import shutil
-import uuid
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -31,6 +30,7 @@ from shapely.geometry import shape
 from shapely.geometry.base import BaseGeometry
 
 from aeromap.errors import InputError, PhotoError
+from aeromap.files import atomic_path, write_text
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
 
 log = logging.getLogger(__name__)
@@ -509,14 +509,9 @@ def _transfer(source: Path, target: Path, move: bool) -> tuple[str, str]:
 
 
 def _copy_atomic(source: Path, target: Path) -> None:
-    """shutil.copy2 to a hidden temporary name beside ``target``, then rename it into place."""
-    tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.part")
-    try:
+    """shutil.copy2 to a hidden ``.part`` name beside ``target``, then rename it into place."""
+    with atomic_path(target, keep_suffix=False) as tmp:
         shutil.copy2(source, tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 # --- manifest, checks, progress --------------------------------------------------------------
@@ -530,18 +525,8 @@ def write_manifest(dest: Path, placements: Sequence[Placement]) -> None:
     writer.writeheader()
     writer.writerows(rows)
     dest.mkdir(parents=True, exist_ok=True)
-    _write_atomic(dest / "manifest.csv", buffer.getvalue())
-    _write_atomic(dest / "manifest.json", json.dumps(rows, indent=1, ensure_ascii=False) + "\n")
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.part")
-    try:
-        tmp.write_text(text, encoding="utf-8", newline="")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_text(dest / "manifest.csv", buffer.getvalue())
+    write_text(dest / "manifest.json", json.dumps(rows, indent=1, ensure_ascii=False) + "\n")
 
 
 def _check_arguments(src: Path, dest: Path, gap_s: float, tolerance_deg: float) -> None:

@@ -36,7 +36,7 @@ class Terrain:
     grid: Grid
 
     @classmethod
-    def level(cls, crs, z: float, centre: tuple[float, float]) -> "Terrain":
+    def level(cls, crs, z: float, centre: tuple[float, float]) -> Terrain:
         """A level plane of height ``z`` around ``centre`` (E, N)."""
         e, n = centre
         h = PLANE_HALF_SIZE
@@ -44,7 +44,7 @@ class Terrain:
         return cls(np.full(grid.shape, z, np.float32), grid)
 
     @classmethod
-    def from_dem(cls, path: str | Path, crs) -> "Terrain":
+    def from_dem(cls, path: str | Path, crs) -> Terrain:
         """Read a DEM (any CRS, resolution) and reproject it once into ``crs`` at its resolution."""
         try:
             with rasterio.open(path) as src:
@@ -72,6 +72,11 @@ class Terrain:
     @property
     def z_range(self) -> tuple[float, float]:
         return float(np.nanmin(self.heights)), float(np.nanmax(self.heights))
+
+    @property
+    def ground_height(self) -> float:
+        """The terrain's median height: the ground a photo's GSD is measured from."""
+        return float(np.nanmedian(self.heights))
 
     def sample(self, grid: Grid) -> np.ndarray:
         """Heights at the pixel centres of ``grid``: (rows, cols) float32, NaN where unknown."""
@@ -251,7 +256,7 @@ class _Bilinear:
     nodes: int
 
     @classmethod
-    def at(cls, grid: Grid, e: np.ndarray, n: np.ndarray) -> "_Bilinear":
+    def at(cls, grid: Grid, e: np.ndarray, n: np.ndarray) -> _Bilinear:
         """Interpolation at world points ``e``, ``n`` (N,) on ``grid`` (≥ 2 × 2; clamped at the borders)."""
         rows, cols = grid.shape
         fc = np.clip((e - grid.left) / grid.res - 0.5, 0.0, cols - 1.0)
@@ -264,7 +269,7 @@ class _Bilinear:
         return cls(corners, weights, rows * cols)
 
     @classmethod
-    def centres(cls, grid: Grid, fine: Grid) -> "_Bilinear":
+    def centres(cls, grid: Grid, fine: Grid) -> _Bilinear:
         """Interpolation from ``grid`` at the (flattened) cell centres of ``fine``."""
         e, n = fine.centres()
         ee, nn = np.meshgrid(e, n)
@@ -274,7 +279,7 @@ class _Bilinear:
         """Heights (N,) at the points from flat node heights ``h`` (nodes,)."""
         return (h[self.corners] * self.weights).sum(axis=0)
 
-    def normal_equations(self, w: np.ndarray, z: np.ndarray) -> tuple["Diagonals", np.ndarray]:
+    def normal_equations(self, w: np.ndarray, z: np.ndarray) -> tuple[Diagonals, np.ndarray]:
         """``(AᵀWA, AᵀWz)`` for point weights ``w`` and heights ``z`` (N,), A the (N, nodes) interpolation.
 
         AᵀWA couples each node with its 8 neighbours only and is summed diagonal by diagonal."""
@@ -521,7 +526,7 @@ def _ground_weights(r: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]
     return (1 - t_above**2) ** 2 * (1 - t_below**2) ** 2, cap
 
 
-def _pcg(matrix: sparse.csr_matrix, b: np.ndarray, x: np.ndarray, multigrid: "_Multigrid",
+def _pcg(matrix: sparse.csr_matrix, b: np.ndarray, x: np.ndarray, multigrid: _Multigrid,
          ) -> tuple[np.ndarray, int]:
     """Solve the SPD system ``matrix`` x = ``b`` (nodes,) by preconditioned conjugate gradients from
     ``x``, until a step moves no node more than :data:`PCG_STEP` metres; also the steps taken."""

@@ -40,7 +40,7 @@ class HeightPyramid:
     top: float              # the DSM's highest height
 
     @classmethod
-    def of(cls, heights: np.ndarray) -> "HeightPyramid":
+    def of(cls, heights: np.ndarray) -> HeightPyramid:
         """The pyramid of a (rows, cols) height grid; NaN (unknown) counts as no obstacle."""
         level = np.where(np.isfinite(heights), heights, -np.inf).astype(np.float32)
         level = cv2.dilate(level, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)

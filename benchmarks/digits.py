@@ -29,10 +29,10 @@ from pathlib import Path
 
 import cv2
 
-from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
-from aeromap.digits.skeleton import classifier
 from aeromap.digits.image import read_image
+from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
 from aeromap.digits.simulate import PanelSpec, panel_sequence, true_periods
+from aeromap.digits.skeleton import classifier
 
 DATA = Path(os.environ.get("AEROMAP_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 SSOCR = ["ssocr", "-d", "-1", "-c", "digits", "-T", "closing", "1"]
@@ -140,11 +140,13 @@ def main() -> None:
     t = time.perf_counter()
     classifier()           # the hovering method's decision tree, trained once per process
     print(f"\nskeleton decision tree trained in {time.perf_counter() - t:.1f} s (once per process, not timed below)")
-    print(f"\n{'sequence (640x480)':22s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} {'frames right':>12s} {'fps':>6s}")
+    print(f"\n{'sequence (640x480)':22s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} "
+          f"{'frames right':>12s} {'fps':>6s}")
     for name, spec in SEQUENCES.items():
         r = score_sequence(name, spec)
         results["synthetic"].append(r)
-        print(f"{name:22s} {r['frames']:6d} {r['periods']:7d} {r['periods_right']:11.1%} {r['frames_right']:12.1%} {r['fps']:6.1f}")
+        print(f"{name:22s} {r['frames']:6d} {r['periods']:7d} {r['periods_right']:11.1%} "
+              f"{r['frames_right']:12.1%} {r['fps']:6.1f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

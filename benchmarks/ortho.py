@@ -188,8 +188,8 @@ class Aeromap:
 
     def __init__(self, images: Path, dem: Path, z_range: tuple[float, float]):
         from aeromap.geodesy import site_crs
-        from aeromap.poses import frames_from_tags, takeoff_height
         from aeromap.photos import scan
+        from aeromap.poses import frames_from_tags, takeoff_height
 
         t = time.perf_counter()
         photos = scan(images).photos

@@ -790,7 +790,8 @@ def print_report(r: dict) -> None:
     print(f"  end-to-end  aeromap {fmt(ratios['aeromap_wall_s'])} s / pycolmap + orthority "
           f"{fmt(ratios['peers_wall_s'])} s = {fmt(ratios['end_to_end_aeromap_over_peers'], '.3f')}   (target <= 0.33)")
     print(f"              against pycolmap + orthority + canvas + OpenCV blend "
-          f"({fmt(ratios['peers_to_a_mosaic_wall_s'])} s): {fmt(ratios['end_to_end_aeromap_over_peers_to_a_mosaic'], '.3f')}")
+          f"({fmt(ratios['peers_to_a_mosaic_wall_s'])} s): "
+          f"{fmt(ratios['end_to_end_aeromap_over_peers_to_a_mosaic'], '.3f')}")
     if ratios["enblend_s"]:
         print(f"  blending    enblend {ratios['enblend_s']:.1f} s / aeromap ortho stage "
               f"{fmt(ratios['aeromap_ortho_stage_s'])} s = {fmt(ratios['blending_enblend_over_aeromap'], '.2f')}"

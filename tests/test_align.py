@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 from aeromap.align import SlidingWindow, block_offsets, coarse_ortho, moved
 from aeromap.camera import load_cameras
-from aeromap.live import LiveConfig, LiveMap
 from aeromap.frame import Frame, PhotoCache
+from aeromap.live import LiveConfig, LiveMap
 from aeromap.quality import bare_ground, measure_offsets
 from aeromap.terrain import Terrain
 

@@ -74,7 +74,8 @@ def test_simulated_pair_is_found(site, tmp_path):
         found = src.read(1)
         assert src.crs.to_epsg() == 32632 and src.nodata == 255
     s = scores(found == 1, truth)
-    print(f"simulated pair: {json.dumps({k: round(v, 3) for k, v in s.items() if k in ('precision', 'recall', 'f1', 'kappa')})}")
+    shown = {k: round(v, 3) for k, v in s.items() if k in ("precision", "recall", "f1", "kappa")}
+    print(f"simulated pair: {json.dumps(shown)}")
     assert s["f1"] >= 0.8
     polygons = json.loads((tmp_path / "changes.geojson").read_text())["features"]
     assert 4 <= len(polygons) <= 8 and report["changes"] == len(polygons)

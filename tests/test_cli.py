@@ -89,9 +89,11 @@ def test_a_dem_that_misses_the_photos_or_lacks_a_crs(runner, small_survey, tmp_p
     with rasterio.open(tmp_path / "nocrs.tif", "w", transform=from_origin(0, 10, 1, 1), **profile) as dst:
         dst.write(np.zeros((1, 10, 10), np.float32))
     images = str(small_survey / "images")
-    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "a"), "--dem", str(tmp_path / "far.tif"), "--mode", "quick"])
+    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "a"), "--dem", str(tmp_path / "far.tif"),
+                                  "--mode", "quick"])
     assert result.exit_code == 1 and "does not cover the photos" in result.stderr
-    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "b"), "--dem", str(tmp_path / "nocrs.tif"), "--mode", "quick"])
+    result = runner.invoke(main, ["map", images, "-o", str(tmp_path / "b"), "--dem", str(tmp_path / "nocrs.tif"),
+                                  "--mode", "quick"])
     assert result.exit_code == 1 and "nocrs.tif: the DEM has no CRS" in result.stderr
 
 

@@ -11,7 +11,12 @@ from click.testing import CliRunner
 
 from aeromap.cli import main
 from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
-from aeromap.digits.simulate import PanelSpec, panel_sequence, true_periods, write_sequence
+from aeromap.digits.simulate import (
+    PanelSpec,
+    panel_sequence,
+    true_periods,
+    write_sequence,
+)
 
 
 def _readings(texts: list[str]) -> list[FrameReading]:

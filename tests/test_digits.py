@@ -6,12 +6,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from aeromap.digits.sequence import read_frames
-from aeromap.digits.image import _SHAPES, GLYPHS, code_of, read_image
-from aeromap.digits.simulate import PanelSpec, panel_sequence
-
 from conftest import shared
+
+from aeromap.digits.image import _SHAPES, GLYPHS, code_of, read_image
+from aeromap.digits.sequence import read_frames
+from aeromap.digits.simulate import PanelSpec, panel_sequence
 
 
 def test_every_digit_and_its_variants_has_one_glyph():

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 from aeromap.errors import InputError
-from aeromap.execute import (DaskExecutor, ProcessExecutor, Scheduler, SerialExecutor,
-                             make_executor)
+from aeromap.execute import (
+    DaskExecutor,
+    ProcessExecutor,
+    Scheduler,
+    SerialExecutor,
+    make_executor,
+)
 
 # ------------------------------------------------------------------ task functions (top level: they pickle)
 

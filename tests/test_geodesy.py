@@ -3,8 +3,17 @@ import pytest
 from pyproj import Proj
 
 from aeromap.errors import GeoError
-from aeromap.geodesy import (R_wc_to_opk, R_wc_to_ypr, grid_convergence, lla_to_world, opk_to_R_wc,
-                             site_crs, utm_crs, world_to_lla, ypr_to_R_wc)
+from aeromap.geodesy import (
+    R_wc_to_opk,
+    R_wc_to_ypr,
+    grid_convergence,
+    lla_to_world,
+    opk_to_R_wc,
+    site_crs,
+    utm_crs,
+    world_to_lla,
+    ypr_to_R_wc,
+)
 
 
 def test_utm_zone_of_known_sites():

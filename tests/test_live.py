@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
+from click.testing import CliRunner
 from rasterio.enums import Resampling
 from rasterio.vrt import WarpedVRT
-from click.testing import CliRunner
 
 from aeromap.cli import main
 from aeromap.live import LiveMap, State
@@ -84,7 +84,7 @@ def test_viewer_and_state_follow_each_photo(small_survey, live_map):
     assert set(state["done"]) == {p.name for p in photos(small_survey)}
     assert state["version"] == len(state["done"])
     layers = (out / "layers.js").read_text()
-    assert '"version": %d' % state["version"] in layers and '"live": true' in layers
+    assert f'"version": {state["version"]}' in layers and '"live": true' in layers
     assert (out / "index.html").is_file() and (out / "viewer" / "viewer.js").is_file()
 
 

@@ -6,8 +6,18 @@ import cv2
 import numpy as np
 import pytest
 
-from aeromap.mosaic import (blend_window, edge_distance, label_pad, levels_for, overlap_means,
-                            overlap_stats, pad_for, seam_labels, solve_gains, window_pad)
+from aeromap.mosaic import (
+    blend_window,
+    edge_distance,
+    label_pad,
+    levels_for,
+    overlap_means,
+    overlap_stats,
+    pad_for,
+    seam_labels,
+    solve_gains,
+    window_pad,
+)
 
 
 def smooth_image(rows, cols, seed=0, lo=40.0, hi=200.0, texture=0.0):

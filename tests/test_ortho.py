@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from aeromap.camera import Camera, Pose
-from aeromap.geodesy import ypr_to_R_wc
 from aeromap.frame import Frame, PhotoCache, footprint, project_grid, seen_bounds
+from aeromap.geodesy import ypr_to_R_wc
 from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 

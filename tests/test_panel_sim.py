@@ -9,7 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from aeromap.digits.simulate import DIGIT_SEGMENTS, DIGIT_VARIANTS, PanelSpec, panel_sequence, write_sequence
+from aeromap.digits.simulate import (
+    DIGIT_SEGMENTS,
+    DIGIT_VARIANTS,
+    PanelSpec,
+    panel_sequence,
+    write_sequence,
+)
 
 #: Small and short: renders in a fraction of a second.
 SMALL = PanelSpec(width=320, height=240, frames_per_period=3, periods=4)

@@ -14,10 +14,19 @@ from PIL import Image
 from PIL.TiffImagePlugin import IFDRational
 
 from aeromap.errors import InputError, PhotoError
-from tests.conftest import shared as shared_path
 from aeromap.photos import (
-    NO_GPS, Attitude, Photo, Rejected, Scan, is_thermal, parse_xmp, read_photo, scan,
+    NO_GPS,
+    Attitude,
+    Photo,
+    Rejected,
+    Scan,
+    is_thermal,
+    parse_xmp,
+    read_photo,
+    scan,
 )
+from tests.conftest import shared as shared_path
+
 
 def shared(sub: str) -> Path:
     """A folder of ../shared/data, or skip the test when it is missing."""

@@ -45,7 +45,8 @@ def test_quick_map_is_within_the_tag_noise(quick_map, small_survey):
 
 
 def test_truth_poses_over_the_dsm_are_exact(small_survey, tmp_path):
-    config = MapConfig(mode=Mode.QUICK, cameras=small_survey / "truth" / "poses.json", dem=small_survey / "truth" / "dsm.tif")
+    truth = small_survey / "truth"
+    config = MapConfig(mode=Mode.QUICK, cameras=truth / "poses.json", dem=truth / "dsm.tif")
     report = run_map(small_survey / "images", tmp_path, config)
     offsets = measure_offsets(tmp_path / "orthophoto.tif", small_survey / "truth" / "ortho.tif", block=128)
     print(f"truth poses: RMSE {offsets.rmse_m * 100:.2f} cm = {offsets.rmse_m / SMALL_SURVEY.gsd:.3f} GSD")

@@ -9,11 +9,18 @@ import numpy as np
 import rasterio
 from click.testing import CliRunner
 from rasterio.windows import Window
+from test_tiles import CRS_UTM, LEFT, TOP, cog  # noqa: F401  (the RGBA COG fixture)
 
 from aeromap.cli import main
-from aeromap.web.publish import CHANGE_RGBA, SUN_ALTITUDE, SUN_AZIMUTH, hillshade, write_change_overlay, write_hillshade
 from aeromap.rasters import Grid, write_heights
-from test_tiles import CRS_UTM, LEFT, TOP, cog  # noqa: F401  (the RGBA COG fixture)
+from aeromap.web.publish import (
+    CHANGE_RGBA,
+    SUN_ALTITUDE,
+    SUN_AZIMUTH,
+    hillshade,
+    write_change_overlay,
+    write_hillshade,
+)
 
 
 def test_hillshade_of_a_tilted_plane_is_its_lambert_shade():

@@ -10,8 +10,17 @@ import pytest
 
 from aeromap.camera import Camera, Pose
 from aeromap.frame import Frame
-from aeromap.sfm import (COLMAP_SHIFT, Prior, _colmap_camera, _pose, feature_reduction, fuse_datum,
-                         place_on_datum, select_pairs, to_camera)
+from aeromap.sfm import (
+    COLMAP_SHIFT,
+    Prior,
+    _colmap_camera,
+    _pose,
+    feature_reduction,
+    fuse_datum,
+    place_on_datum,
+    select_pairs,
+    to_camera,
+)
 
 CAMERA = Camera(1600, 1200, 1210.0, 1205.0, 801.3, 598.7, -0.03, 0.008, 0.0004, -0.0003)
 DOWN = np.diag([1.0, -1.0, -1.0])          # camera looking straight down, image top to the north

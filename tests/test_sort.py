@@ -159,7 +159,7 @@ def test_rerun_keeps_everything_and_writes_nothing(card, tmp_path):
     assert [p.destination for p in second if p.action == "kept"] == \
         [p.destination for p in first if p.action == "copied"]
     assert "already in DEST with the same content" in by_name(second)["A1.JPG"].reason
-    rows = list(csv.DictReader(open(dest / "manifest.csv", encoding="utf-8")))
+    rows = list(csv.DictReader((dest / "manifest.csv").read_text(encoding="utf-8").splitlines()))
     assert sum(r["action"] == "kept" for r in rows) == 12
 
 

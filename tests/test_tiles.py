@@ -14,8 +14,18 @@ from rasterio.vrt import WarpedVRT
 from rasterio.warp import transform
 
 from aeromap.rasters import CogWriter, Grid
-from aeromap.web.tiles import (TILE, WEB_MERCATOR, TileRenderer, decode, parent_from_children, render_layer,
-                           tile_path, tile_res, tileset_of, write_pmtiles)
+from aeromap.web.tiles import (
+    TILE,
+    WEB_MERCATOR,
+    TileRenderer,
+    decode,
+    parent_from_children,
+    render_layer,
+    tile_path,
+    tile_res,
+    tileset_of,
+    write_pmtiles,
+)
 
 CRS_UTM = "EPSG:32632"
 LEFT, TOP, RES = 500000.0, 5200000.0, 0.1          # 9° E, 46.9° N

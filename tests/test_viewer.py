@@ -311,9 +311,9 @@ def test_published_orthophoto_is_drawn(tmp_path, open_viewer):
     """End to end: an orthophoto tiled by aeromap.web.publish shows in the page, and zooming in
     fetches the next level's tiles."""
     import rasterio
+    from test_tiles import cog as cog_fixture
 
     from aeromap.web.publish import publish
-    from test_tiles import cog as cog_fixture
 
     ortho = cog_fixture.__wrapped__(type("Factory", (), {"mktemp": lambda self, name: tmp_path})())
     publish(ortho, tmp_path / "web", workers=1)

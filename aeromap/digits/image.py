@@ -444,7 +444,7 @@ def decode(levels: np.ndarray, strength: float, reference: float) -> tuple[str, 
         return " ", 0.5      # the cell lies mostly outside the photo: what is there is unseen
     threshold = max(LIT, RELATIVE * np.nanmax(levels))
     lit = np.where(known, levels > threshold, False)
-    errors = ((GLYPH_BITS != lit) & known).sum(axis=1)
+    errors = ((lit != GLYPH_BITS) & known).sum(axis=1)
     distance = np.where(known, np.abs(GLYPH_BITS - np.clip(np.nan_to_num(levels), 0, 1)), 0).sum(axis=1)
     order = np.lexsort((distance, errors))
     best = order[0]

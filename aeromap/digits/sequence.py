@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 
 from aeromap.digits.face import face_homography, face_size, find_faces, rectify
-from aeromap.digits.static import PanelModel, fit_panel, read_panel
 from aeromap.digits.image import Reading, read_image
+from aeromap.digits.static import PanelModel, fit_panel, read_panel
 from aeromap.errors import InputError
 
 log = logging.getLogger(__name__)

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from aeromap.digits.skeleton import classify
 from aeromap.digits.image import GLYPH_BITS, GLYPH_CHARS, SAMPLE_BOXES, Reading
+from aeromap.digits.skeleton import classify
 
 #: Height of the rectified row in canonical pixels.
 CELL_HEIGHT = 64
@@ -185,7 +185,7 @@ def read_panel(model: PanelModel, image: np.ndarray, method: str = "templates") 
             char, conf = classify(ink)
             text, confidence = text + char + point, min(confidence, conf)
             continue
-        errors = (GLYPH_BITS != lit).sum(axis=1)
+        errors = (lit != GLYPH_BITS).sum(axis=1)
         best = int(np.argmin(errors))
         ties = [i for i in np.flatnonzero(errors == errors[best]) if GLYPH_CHARS[i] != GLYPH_CHARS[best]]
         if errors[best] > 1 or ties:

@@ -32,7 +32,8 @@ from rasterio.windows import Window
 
 from aeromap.errors import InputError
 from aeromap.execute import make_executor
-from aeromap.rasters import CogWriter, Grid, atomic_path
+from aeromap.files import atomic_path
+from aeromap.rasters import CogWriter, Grid
 
 TILE = 256
 WEB_MERCATOR = morecantile.tms.get("WebMercatorQuad")

@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 from pyproj import Transformer
 
-from aeromap.rasters import atomic_path
+from aeromap.files import atomic_path
 from aeromap.web.tiles import TILE, WEB_MERCATOR, decode, tile_path, write_tile
 
 LAYER = "ortho"

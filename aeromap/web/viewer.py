@@ -16,15 +16,14 @@ from __future__ import annotations
 
 import html
 import json
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from aeromap.errors import InputError
+from aeromap.files import write_text
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
@@ -115,19 +114,8 @@ def layers_script(layers: list[Layer], live: bool = False, version: int = 0) -> 
 
 
 def write_layers(out: Path, layers: list[Layer], live: bool = False, version: int = 0) -> None:
-    """(Re)write only ``OUT/layers.js``, atomically (a temporary file, then ``os.replace``)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    text = layers_script(layers, live=live, version=version)
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".layers.", suffix=".js.tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600: a web server running as another user could not read it
-        os.replace(tmp, out / "layers.js")
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """(Re)write only ``OUT/layers.js``, atomically (a temporary file, then a rename)."""
+    write_text(Path(out) / "layers.js", layers_script(layers, live=live, version=version))
 
 
 def write_viewer(out: Path, layers: list[Layer], title: str = "aeromap", live: bool = False,
