@@ -68,7 +68,7 @@ class Method(str, enum.Enum):
     MULTISCALE = "multiscale"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ChangeConfig:
     """Options of ``aeromap change``."""
 

@@ -246,8 +246,8 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, gr
 
     if workers is not None and scheduler is None:
         scheduler = "dask"
-    config = MapConfig(Mode(mode), resolution, dem, dsm, ground_height, cameras, resume=resume,
-                       scheduler=scheduler, workers=workers)
+    config = MapConfig(mode=Mode(mode), resolution=resolution, dem=dem, dsm=dsm, ground_height=ground_height,
+                       cameras=cameras, resume=resume, scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)
@@ -288,7 +288,7 @@ def change(images, out: Path, method, h, k, min_area, no_coregister, quiet) -> N
     """
     from aeromap.change import ChangeConfig, Method, run_change
 
-    config = ChangeConfig(Method(method), h=h, k=k, min_area_px=min_area, coregister=not no_coregister)
+    config = ChangeConfig(method=Method(method), h=h, k=k, min_area_px=min_area, coregister=not no_coregister)
     with StageProgress(not quiet) as bars:
         report = run_change(list(images), out, config, lambda i, n: bars("change", i, n))
     shifts = ", ".join(f"({dx:+.2f}, {dy:+.2f}) px" for dx, dy in report["shifts_px"][1:])
@@ -335,7 +335,8 @@ def plan(area: Path, out: Path, camera, sensor, focal, image, altitude, gsd, fro
     if (altitude is None) == (gsd is None):
         raise InputError("give either --altitude METRES or --gsd CM")
     height = altitude if altitude is not None else cam.altitude_for(gsd / 100)
-    result = plan_survey(read_area(area), cam, PlanSpec(height, front, side, speed, battery, reserve))
+    spec = PlanSpec(altitude=height, front=front, side=side, speed=speed, battery_min=battery, reserve=reserve)
+    result = plan_survey(read_area(area), cam, spec)
     paths = write_plan(result, out)
     summary = result.summary()
     click.echo(f"GSD {summary['gsd_cm']:.2f} cm at {summary['altitude_m']:.1f} m; footprint "
@@ -440,7 +441,7 @@ def tiles(ortho: Path, out: Path, dem, change, ext: str, pmtiles: bool, workers,
     if not ortho.is_file():
         raise click.ClickException(f"{ortho}: file not found")
     with StageProgress(not quiet) as bars:
-        report = publish(ortho, out, dem, change, ext, pmtiles, workers, bars)
+        report = publish(ortho, out, dem=dem, change=change, ext=ext, pmtiles=pmtiles, workers=workers, progress=bars)
     for layer, info in report.items():
         if layer != "viewer":
             click.echo(f"{layer}: {info['tiles_written']} tiles, zoom {info['minzoom']}-{info['maxzoom']}")

@@ -52,7 +52,7 @@ MAD_SIGMA = 1.4826
 MIN_TURN_DEG = 30.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class DsmConfig:
     """How to compute the DSM. Distances in metres, disparities and windows in matching pixels."""
 

@@ -209,6 +209,13 @@ def seen_bounds(frame: Frame, terrain: Terrain) -> tuple[float, float, float, fl
             min(e_in.max() + g.res, box[2]), min(n_in.max() + g.res, box[3]))
 
 
+def seen_frames(frames: list[Frame], terrain: Terrain) -> tuple[list[Frame], list[tuple], list[str]]:
+    """The frames that see the terrain, their :func:`seen_bounds`, and the names of the others."""
+    seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
+    names = {f.name for f, _ in seen}
+    return [f for f, _ in seen], [b for _, b in seen], sorted(f.name for f in frames if f.name not in names)
+
+
 class PhotoCache:
     """Decoded photos (RGB uint8, possibly reduced by 2/4/8), least recently used first out.
 

@@ -72,7 +72,7 @@ LATTICE_STEP = 8
 WRITE_PAUSE_S = 5.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LiveConfig:
     """Options of ``aeromap live``."""
 

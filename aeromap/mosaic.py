@@ -37,7 +37,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import rasterio
 import shapely.geometry
 from numba import njit
 from rasterio import features
@@ -46,9 +45,10 @@ from skimage import measure
 
 from aeromap.execute import SerialExecutor
 from aeromap.files import atomic_path
-from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds
+from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_frames
 from aeromap.geodesy import geometry_to_lonlat
-from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid
+from aeromap.ortho import mosaic_report, write_windows
+from aeromap.rasters import Grid
 from aeromap.terrain import Terrain
 from aeromap.visibility import HeightPyramid, hidden
 
@@ -431,7 +431,7 @@ def blend_window(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], lab
 GAIN_GRID_PIXELS = 500_000
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BlendConfig:
     """How the seamless mosaic is made."""
 
@@ -452,7 +452,7 @@ class _Scene:
     occlusion: HeightPyramid | None = None
 
 
-def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
+def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, gsd: float,
                    config: BlendConfig = BlendConfig(), progress: Callable[[int, int], None] | None = None,
                    cache_mb: float = 1500.0, executor=None, occlusion: bool = False,
                    unseen_path: Path | None = None) -> dict:
@@ -471,10 +471,8 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     says how much was hidden and how much no photo sees (:class:`_BlindSpots`), and
     ``unseen_path`` (GeoJSON) gets the outlines of the places no photo sees.
     """
-    seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
-    unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
-    scene = _Scene([f for f, _ in seen], [b for _, b in seen], np.ones((len(seen), 3)),
-                   HeightPyramid.of(terrain.heights) if occlusion else None)
+    seen, boxes, unseen = seen_frames(frames, terrain)
+    scene = _Scene(seen, boxes, np.ones((len(seen), 3)), HeightPyramid.of(terrain.heights) if occlusion else None)
     scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g)
     executor = executor or SerialExecutor()
     job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / executor.workers,
@@ -482,21 +480,19 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd:
     windows = list(grid.windows(config.block))
     tasks = [(job, window) for window in windows]
     results = executor.map(_blend_task, tasks, progress=progress)
-    filled, failed = 0, {}
+    failed: dict[str, str] = {}
     blind = _BlindSpots(grid, len(scene.frames)) if occlusion else None
-    with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
+
+    def mosaics():
         for window, (rgba, bad, counts) in zip(windows, results):
             failed.update(bad)
             if blind is not None:
                 blind.add(window, *counts)
-            if rgba is not None:
-                filled += int(np.count_nonzero(rgba[3]))
-                writer.write(window, rgba)
-    unusable = {**failed, **{name: "sees none of the terrain" for name in unseen}}
-    report = {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
-              "decode_reduction": job.reduction, "pad_px": job.pad,
-              "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
-              "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
+            yield rgba
+
+    filled = write_windows(path, grid, windows, mosaics())
+    report = {**mosaic_report(grid, len(windows), filled, job.reduction, failed, unseen), "pad_px": job.pad,
+              "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)}}
     if blind is not None:
         report["occlusion"] = blind.report([f.name for f in scene.frames])
         if unseen_path is not None:

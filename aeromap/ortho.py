@@ -8,17 +8,18 @@ pixel is taken from the photo with the lowest score, feathered over a short dist
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 import rasterio
+from rasterio.windows import Window
 
 from aeromap.errors import InputError, PhotoError
 from aeromap.files import atomic_path
-from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds
+from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds, seen_frames
 from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid, open_rgba
 from aeromap.terrain import Terrain
 
@@ -62,7 +63,7 @@ def mosaic_window(frames: list[Frame], boxes: list[tuple], sub: Grid, terrain: T
     return out
 
 
-def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: float,
+def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, gsd: float,
                 feather_px: float = 12.0, block: int = 1024,
                 progress: Callable[[int, int], None] | None = None, cache_mb: float = 1500.0) -> dict:
     """Write the nearest-to-nadir mosaic of ``frames`` on ``grid`` as an RGBA COG at ``path``.
@@ -71,25 +72,40 @@ def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, gsd: fl
     Returns counts for the report.
     """
     cache = PhotoCache(reduction_for(grid.res, gsd), cache_mb)
-    seen = [(f, box) for f in frames if (box := seen_bounds(f, terrain)) is not None]
-    unseen = sorted({f.name for f in frames} - {f.name for f, _ in seen})
-    frames, boxes = [f for f, _ in seen], [b for _, b in seen]
+    frames, boxes, unseen = seen_frames(frames, terrain)
     mean_height = float(np.median([f.pose.C[2] for f in frames])) - terrain.z_range[0]
     feather_tan = 2 * feather_px * grid.res / max(mean_height, 1.0)
     windows = list(grid.windows(block))
+
+    def mosaics():
+        for i, window in enumerate(windows):
+            yield mosaic_window(frames, boxes, grid.window_grid(window), terrain, cache, feather_tan)
+            if progress:
+                progress(i + 1, len(windows))
+
+    filled = write_windows(path, grid, windows, mosaics())
+    return mosaic_report(grid, len(windows), filled, cache.reduction, cache.failed, unseen)
+
+
+def write_windows(path, grid: Grid, windows: list[Window], rgbas: Iterable[np.ndarray | None]) -> int:
+    """Write each (4, rows, cols) uint8 RGBA of ``rgbas`` (None: nothing there) into its window of
+    an RGBA COG at ``path``; returns how many pixels have data."""
     filled = 0
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
-        for i, window in enumerate(windows):
-            rgba = mosaic_window(frames, boxes, grid.window_grid(window), terrain, cache, feather_tan)
+        for window, rgba in zip(windows, rgbas):
             if rgba is not None:
                 filled += int(np.count_nonzero(rgba[3]))
                 writer.write(window, rgba)
-            if progress:
-                progress(i + 1, len(windows))
-    unusable = {**cache.failed, **{name: "sees none of the terrain" for name in unseen}}
-    return {"windows": len(windows), "pixels": int(grid.shape[0] * grid.shape[1]),
-            "pixels_filled": filled, "decode_reduction": cache.reduction,
-            "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
+    return filled
+
+
+def mosaic_report(grid: Grid, windows: int, filled: int, reduction: int, failed: dict[str, str],
+                  unseen: list[str]) -> dict:
+    """The report of a mosaic: its size, what was filled, the decode reduction and the photos
+    that could not be used (``failed``: {name: reason}; ``unseen``: names that see no terrain)."""
+    unusable = {**failed, **dict.fromkeys(unseen, "sees none of the terrain")}
+    return {"windows": windows, "pixels": int(grid.shape[0] * grid.shape[1]), "pixels_filled": filled,
+            "decode_reduction": reduction, "unusable": [{"image": k, "reason": v} for k, v in unusable.items()]}
 
 
 def ortho_photo(frame: Frame, terrain: Terrain, res: float, path, block: int = 2048,

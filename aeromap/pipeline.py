@@ -26,7 +26,7 @@ from pyproj import CRS
 from aeromap.camera import load_cameras, save_cameras
 from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError
-from aeromap.execute import Executor, make_executor
+from aeromap.execute import Executor, SerialExecutor, make_executor
 from aeromap.files import atomic_path
 from aeromap.frame import Frame, footprint, median_gsd, seen_bounds
 from aeromap.geodesy import crs_name, site_crs
@@ -56,7 +56,7 @@ class Mode(str, enum.Enum):
         return cls.QUICK if value == "fast" else None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MapConfig:
     """Options of ``aeromap map``."""
 
@@ -113,11 +113,20 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
     config.check()
     project = Project(out, resume=config.resume)
     try:
-        with make_executor(config.scheduler, config.workers) as executor:
+        with _executor(config) as executor:
             return _run_stages(project, photos_dir, config, executor, progress)
     except AeromapError as exc:
         project.write_report({"error": str(exc)})
         raise
+
+
+def _executor(config: MapConfig) -> Executor:
+    """Where per-photo work runs. Quick mode sends none out, so it starts no pool or cluster."""
+    if config.mode is not Mode.QUICK:
+        return make_executor(config.scheduler, config.workers)
+    if config.scheduler is not None or config.workers is not None:
+        log.warning("quick mode maps in this process: --scheduler and --workers are not used")
+    return SerialExecutor()
 
 
 def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Executor,
@@ -157,13 +166,14 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     if not project.finished("ortho"):
         with project.stage("ortho") as info:
             if config.mode is not Mode.QUICK:
-                info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd,
-                                           replace(config.blend, block=config.block), tick("ortho"),
-                                           config.cache_mb, executor, occlusion=config.mode is Mode.TRUE,
-                                           unseen_path=project.unseen))
+                info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd=gsd,
+                                           config=replace(config.blend, block=config.block), progress=tick("ortho"),
+                                           cache_mb=config.cache_mb, executor=executor,
+                                           occlusion=config.mode is Mode.TRUE, unseen_path=project.unseen))
             else:
-                info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd, config.feather_px,
-                                        config.block, tick("ortho"), config.cache_mb))
+                info.update(orthomosaic(frames, grid, terrain, project.orthophoto, gsd=gsd,
+                                        feather_px=config.feather_px, block=config.block, progress=tick("ortho"),
+                                        cache_mb=config.cache_mb))
     unusable = {item["image"]: item["reason"] for item in project.stages["ortho"]["unusable"]}
     rejected += [Rejected(name, reason) for name, reason in unusable.items()]
 

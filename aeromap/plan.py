@@ -91,7 +91,7 @@ class CameraSpec:
         return across, across * self.height / self.width
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PlanSpec:
     """How to fly: height above ground (m), overlaps (fractions), speed, battery, reserve."""
 

@@ -46,7 +46,7 @@ COLMAP_SHIFT = 0.5
 Progress = Callable[[int, int], None]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SfmConfig:
     """Options of the tie-point and adjustment stages."""
 

@@ -37,7 +37,7 @@ from aeromap.rasters import Grid, write_heights, write_rgb
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SurveySpec:
     """What to simulate. Distances in metres, angles in degrees, image sizes in pixels."""
 

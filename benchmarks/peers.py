@@ -366,7 +366,7 @@ def child_aeromap_blend(images: str, cameras: str, dtm: str, res: float, out: st
     grid, gsd = output_grid(frames, terrain, res)
     stages = Stages()
     with stages.stage("blended_mosaic"), make_executor() as executor:
-        blended_mosaic(frames, grid, terrain, out, gsd, BlendConfig(), executor=executor)
+        blended_mosaic(frames, grid, terrain, out, gsd=gsd, config=BlendConfig(), executor=executor)
     return {"stages": stages.result}
 
 

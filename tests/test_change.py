@@ -125,7 +125,7 @@ def szada_scores(method: Method, tmp_path) -> dict:
     root = shared("cd_sztaki_airchange_szada", "szada")
     total = np.zeros(4, int)
     for i in range(1, 8):
-        run_change([root / str(i) / "im1.png", root / str(i) / "im2.png"], tmp_path / str(i), ChangeConfig(method))
+        run_change([root / str(i) / "im1.png", root / str(i) / "im2.png"], tmp_path / str(i), ChangeConfig(method=method))
         with rasterio.open(tmp_path / str(i) / "change.tif") as src:
             found = src.read(1) == 1
         s = scores(found, cv2.imread(str(root / str(i) / "gt.png"), cv2.IMREAD_GRAYSCALE) > 128)

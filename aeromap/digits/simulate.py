@@ -60,7 +60,7 @@ _MARGIN = 0.06                # digit-area margin around the glyphs, in digit he
 _FOCAL = 0.9                  # focal length in frame widths (horizontal field of view ≈ 58°)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PanelSpec:
     """What to render. Sizes in pixels of the output frame unless said otherwise."""
 

@@ -82,7 +82,7 @@ def write_change_overlay(change, path, block: int = 1024) -> Path:
     return Path(path)
 
 
-def publish(ortho, out, dem=None, change=None, ext: str = "png", pmtiles: bool = False,
+def publish(ortho, out, *, dem=None, change=None, ext: str = "png", pmtiles: bool = False,
             workers: int | None = None, progress: Progress | None = None) -> dict:
     """Tile the orthophoto (and a hillshade of ``dem``, the ``change`` overlay) into
     ``out/<layer>/`` and write the viewer ``out/index.html``; returns what was written."""
