@@ -17,7 +17,7 @@ from __future__ import annotations
 import enum
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +32,9 @@ from aeromap.frame import Frame, footprint, median_gsd, seen_bounds
 from aeromap.geodesy import crs_name, site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
 from aeromap.ortho import orthomosaic
-from aeromap.photos import Rejected, scan
+from aeromap.photos import Photo, Rejected, scan
 from aeromap.poses import frames_from_file, frames_from_tags, takeoff_height
-from aeromap.project import Project
+from aeromap.project import Project, digest, file_signature
 from aeromap.rasters import Grid, write_heights
 from aeromap.sfm import Prior, SfmConfig, reconstruct
 from aeromap.terrain import Terrain, fit_dtm
@@ -151,20 +151,22 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
             raise InputError(f"{photos_dir}: no photo could be placed ({len(rejected)} rejected)")
         info.update(frames=len(frames), source=str(config.cameras or "tags"))
     epsg = crs_name(crs)
+    inputs = stage_inputs(config, found.photos)
 
     points, rms = None, None
     if config.mode is not Mode.QUICK and config.cameras is None:
         priors = {p.name: Prior.of(p, config.sfm) for p in found.photos}
-        frames, points, adjusted = _adjust(project, frames, priors, config, executor, epsg, takeoff, progress)
+        frames, points, adjusted = _adjust(project, inputs["sfm"], frames, priors, config, executor, epsg, takeoff,
+                                           progress)
         rejected += [Rejected(r["image"], r["reason"]) for r in adjusted["rejected"]]
         rms = adjusted["reprojection_rms_px"]
 
-    terrain, grid, gsd = _terrain(project, config, crs, frames, points, takeoff)
+    terrain, grid, gsd = _terrain(project, inputs["terrain"], config, crs, frames, points, takeoff)
     if config.mode is Mode.TRUE:
-        terrain, grid = _surface(project, config, frames, terrain, grid, executor, tick("dsm"))
+        terrain, grid = _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"))
 
-    if not project.finished("ortho"):
-        with project.stage("ortho") as info:
+    if not project.finished("ortho", inputs["ortho"]):
+        with project.stage("ortho", inputs["ortho"]) as info:
             if config.mode is not Mode.QUICK:
                 info.update(blended_mosaic(frames, grid, terrain, project.orthophoto, gsd=gsd,
                                            config=replace(config.blend, block=config.block), progress=tick("ortho"),
@@ -195,15 +197,36 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     })
 
 
-def _adjust(project: Project, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
+def stage_inputs(config: MapConfig, photos: list[Photo]) -> dict[str, dict]:
+    """What the result of each resumable stage depends on: options, input files (see
+    :func:`~aeromap.project.file_signature`) and the digest of the stage before it, so that a
+    change re-runs every stage from the first one it affects (:meth:`Project.finished`)."""
+    stats = sorted((p.name, (st := p.path.stat()).st_size, st.st_mtime_ns) for p in photos)
+    poses = {"photos": {"count": len(photos), "digest": digest({"photos": stats})},
+             "cameras": file_signature(config.cameras)}
+    adjusted = config.mode is not Mode.QUICK and config.cameras is None
+    sfm = {"after": digest(poses), "sfm": asdict(config.sfm)}
+    terrain = {"after": digest(sfm if adjusted else poses), "dem": file_signature(config.dem),
+               "ground_height": config.ground_height,
+               # a fitted DTM's cells follow the points; a DEM or plane is written at the output's
+               "resolution": None if adjusted and config.dem is None else config.resolution}
+    dsm = {"after": digest(terrain), "dsm": file_signature(config.dsm), "matching": asdict(config.matching),
+           "resolution": config.resolution}          # a matched DSM covers the mosaic's snapped extent
+    mosaic = {"feather_px": config.feather_px} if config.mode is Mode.QUICK else {"blend": asdict(config.blend)}
+    ortho = {"after": digest(dsm if config.mode is Mode.TRUE else terrain), "mode": config.mode.value,
+             "resolution": config.resolution, "block": config.block, **mosaic}
+    return {"sfm": sfm, "terrain": terrain, "dsm": dsm, "ortho": ortho}
+
+
+def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
             executor: Executor, epsg: str, takeoff: float | None,
             progress: Progress | None) -> tuple[list[Frame], np.ndarray, dict]:
     """The ``sfm`` stage: adjusted frames, sparse points (3, N) and the stage's report."""
-    if project.finished("sfm"):
+    if project.finished("sfm", inputs):
         _, known = load_cameras(project.cameras)
         frames = [replace(f, camera=known[f.name][0], pose=known[f.name][1]) for f in frames if f.name in known]
         return frames, np.load(project.points), project.stages["sfm"]
-    with project.stage("sfm") as info:
+    with project.stage("sfm", inputs) as info:
         rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
                           progress=progress)
         save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in rec.frames])
@@ -213,14 +236,14 @@ def _adjust(project: Project, frames: list[Frame], priors: dict[str, Prior], con
     return rec.frames, rec.xyz, info
 
 
-def _terrain(project: Project, config: MapConfig, crs: CRS, frames: list[Frame], points: np.ndarray | None,
+def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames: list[Frame], points: np.ndarray | None,
              takeoff: float | None) -> tuple[Terrain, Grid, float]:
     """The ``terrain`` stage: the DEM, the DTM fitted under ``points``, or a level plane; writes
     ``dtm.tif``. Returns the terrain, the mosaic's grid and the photos' GSD."""
-    if project.finished("terrain"):
+    if project.finished("terrain", inputs):
         terrain = Terrain.from_dem(project.dtm, crs)
         return (terrain, *output_grid(frames, terrain, config.resolution))
-    with project.stage("terrain") as info:
+    with project.stage("terrain", inputs) as info:
         if config.dem is None and points is not None:
             terrain, fit = fitted_terrain(frames, points, crs)
             info.update(source="sparse points", **fit)
@@ -236,15 +259,15 @@ def _terrain(project: Project, config: MapConfig, crs: CRS, frames: list[Frame],
     return terrain, grid, gsd
 
 
-def _surface(project: Project, config: MapConfig, frames: list[Frame], dtm: Terrain, grid: Grid,
+def _surface(project: Project, inputs: dict, config: MapConfig, frames: list[Frame], dtm: Terrain, grid: Grid,
              executor: Executor, progress) -> tuple[Terrain, Grid]:
     """The ``dsm`` stage of true mode: ``--dsm`` reprojected into the site CRS, or a DSM matched
     from the photos over the mosaic's extent (holes filled from ``dtm``); writes ``dsm.tif``.
     Returns the DSM and the mosaic's grid over it."""
-    if project.finished("dsm"):
+    if project.finished("dsm", inputs):
         dsm = Terrain.from_dem(project.dsm, grid.crs)
     else:
-        with project.stage("dsm") as info:
+        with project.stage("dsm", inputs) as info:
             if config.dsm is not None:
                 dsm = Terrain.from_dem(config.dsm, grid.crs)
                 info.update(source=str(config.dsm))

@@ -1,11 +1,14 @@
 """The project folder: the one place that knows where each artefact lives, stage reports, resume.
 
-A stage that finishes records its report in ``stages/NAME.json`` after its artefacts are written;
-a resumed project reads those back, so only the stages that never finished run again.
+A stage that finishes records its report in ``stages/NAME.json`` after its artefacts are written,
+with the inputs it was made from (options, and the size and time of the files it read: see
+:func:`file_signature`). A resumed project reads those back; a stage is reused only if it finished
+and its inputs are the same, so a changed option or file re-runs the stages it affects.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -33,6 +36,23 @@ def _rss_mb() -> float:
         except psutil.Error:        # a worker that just ended
             pass
     return total / 1e6
+
+
+def file_signature(path: str | os.PathLike | None) -> dict | None:
+    """What a stage records of an input file: its absolute path, size and modification time."""
+    if path is None:
+        return None
+    info = Path(path).stat()
+    return {"path": str(Path(path).resolve()), "bytes": info.st_size, "mtime_ns": info.st_mtime_ns}
+
+
+def digest(inputs: dict) -> str:
+    """A short fingerprint of a stage's inputs, for the stages that follow it to record."""
+    return hashlib.sha256(_canonical(inputs).encode()).hexdigest()[:16]
+
+
+def _canonical(inputs: dict) -> str:
+    return json.dumps(inputs, sort_keys=True, default=str)
 
 
 class _PeakSampler(threading.Thread):
@@ -78,14 +98,25 @@ class Project:
     points = property(lambda self: self.root / "sfm" / "points.npy")
     stage_dir = property(lambda self: self.root / "stages")
 
-    def finished(self, name: str) -> bool:
-        """Whether stage ``name`` finished in an earlier run that is being resumed."""
-        return self.stages.get(name, {}).get("resumed", False)
+    def finished(self, name: str, inputs: dict) -> bool:
+        """Whether stage ``name`` finished, from the same ``inputs``, in the run being resumed."""
+        earlier = self.stages.get(name, {})
+        if not earlier.get("resumed"):
+            return False
+        before = earlier.get("inputs", {})
+        now = json.loads(_canonical(inputs))
+        if before == now:
+            return True
+        changed = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+        log.warning("--resume: stage %s runs again, its inputs changed (%s)", name,
+                    ", ".join("earlier stages" if k == "after" else k for k in changed))
+        return False
 
     @contextmanager
-    def stage(self, name: str) -> Iterator[dict]:
-        """Time a stage and sample its peak memory; the yielded dict collects its counts."""
-        info: dict = {}
+    def stage(self, name: str, inputs: dict | None = None) -> Iterator[dict]:
+        """Time a stage and sample its peak memory; the yielded dict collects its counts.
+        ``inputs`` (what :meth:`finished` compares on resume) are recorded with them."""
+        info: dict = {} if inputs is None else {"inputs": json.loads(_canonical(inputs))}
         sampler = _PeakSampler()
         sampler.start()
         start = time.perf_counter()

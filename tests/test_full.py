@@ -2,6 +2,7 @@
 against NodeODM; resume after a kill; Dask gives the local pool's result; bounded memory."""
 
 import json
+import shutil
 import subprocess
 import time
 
@@ -107,7 +108,7 @@ def test_the_dtm_follows_the_ground_not_the_roofs(full_map):
 
 
 def map_small(survey, out, **options) -> dict:
-    return run_map(survey / "images", out, MapConfig(mode=Mode.FULL, resolution=0.1, **options))
+    return run_map(survey / "images", out, MapConfig(**{"mode": Mode.FULL, "resolution": 0.1, **options}))
 
 
 def read_ortho(out) -> np.ndarray:
@@ -137,6 +138,17 @@ def test_a_killed_run_resumes_to_the_same_result(small_survey, small_full, tmp_p
     assert report["stages"]["sfm"]["resumed"] and not report["stages"]["ortho"].get("resumed")
     np.testing.assert_array_equal(read_ortho(out), read_ortho(clean))
     np.testing.assert_allclose(centre_errors(out / "cameras.json", clean / "cameras.json"), 0, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_resume_at_another_resolution_keeps_the_adjustment_and_the_dtm(small_full, small_survey, tmp_path):
+    clean, _ = small_full
+    out = tmp_path / "coarser"
+    shutil.copytree(clean, out)
+    report = map_small(small_survey, out, resume=True, resolution=0.2)
+    stages = report["stages"]
+    assert stages["sfm"]["resumed"] and stages["terrain"]["resumed"] and not stages["ortho"].get("resumed")
+    assert report["resolution_m"] == 0.2
 
 
 @pytest.mark.slow

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -168,3 +169,34 @@ def test_memory_does_not_grow_with_the_mosaic(small_survey, tmp_path):
     print(f"mosaic {raw_growth_mb:.0f} MB larger, peak memory {growth_mb:+.0f} MB")
     assert raw_growth_mb > 300
     assert growth_mb < 0.2 * raw_growth_mb
+
+
+# --------------------------------------------------------------------------- resume
+
+
+def test_resume_with_nothing_changed_reruns_nothing(small_survey, tmp_path):
+    truth = small_survey / "truth"
+    config = MapConfig(mode=Mode.QUICK, cameras=truth / "poses.json", dem=truth / "dtm.tif", resolution=0.2)
+    run_map(small_survey / "images", tmp_path, config)
+    again = run_map(small_survey / "images", tmp_path, replace(config, resume=True))
+    assert again["stages"]["terrain"]["resumed"] and again["stages"]["ortho"]["resumed"]
+
+
+def test_resume_with_another_dem_reruns_the_terrain_and_the_ortho(small_survey, tmp_path, caplog):
+    truth = small_survey / "truth"
+    config = MapConfig(mode=Mode.QUICK, cameras=truth / "poses.json", dem=truth / "dtm.tif", resolution=0.2)
+    first = run_map(small_survey / "images", tmp_path, config)
+    config = replace(config, dem=truth / "dsm.tif", resume=True)
+    changed = run_map(small_survey / "images", tmp_path, config)
+    assert not changed["stages"]["terrain"].get("resumed") and not changed["stages"]["ortho"].get("resumed")
+    assert "stage terrain runs again, its inputs changed (dem)" in caplog.text
+    assert first["stages"]["terrain"]["source"].endswith("dtm.tif")
+    assert changed["stages"]["terrain"]["source"].endswith("dsm.tif")
+    # a new resolution: a new ortho; a photo less: everything from the poses on
+    finer = run_map(small_survey / "images", tmp_path, replace(config, resolution=0.25))
+    assert finer["resolution_m"] == 0.25 and not finer["stages"]["ortho"].get("resumed")
+    images = tmp_path / "images"
+    shutil.copytree(small_survey / "images", images)
+    sorted(images.iterdir())[0].unlink()
+    fewer = run_map(images, tmp_path, replace(config, resolution=0.25))
+    assert fewer["photos_total"] == 7 and not fewer["stages"]["terrain"].get("resumed")
