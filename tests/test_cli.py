@@ -6,6 +6,7 @@ import pytest
 from click.testing import CliRunner
 
 from aeromap.cli import main
+from tests.conftest import SMALL_SURVEY
 
 
 @pytest.fixture()
@@ -68,7 +69,11 @@ def test_ground_height_needed_without_relative_altitude(runner, small_survey, tm
 
 
 @pytest.mark.slow
-def test_demo_runs_and_reports_its_distance_from_the_truth(runner, tmp_path):
+def test_demo_runs_and_reports_its_distance_from_the_truth(runner, tmp_path, monkeypatch):
+    """The demo's wiring (render, map, judge, publish), on the tests' small survey."""
+    import aeromap.simulate
+
+    monkeypatch.setattr(aeromap.simulate, "SurveySpec", lambda seed: SMALL_SURVEY)
     result = runner.invoke(main, ["demo", str(tmp_path / "demo")])
     assert result.exit_code == 0, result.output
     assert "distance from the truth: RMSE" in result.stdout

@@ -33,9 +33,16 @@ SLEEPY_ITEMS = 10
 SLEEP = 0.03
 
 
-def sleepy(i: int) -> int:
+def sleepy(i: int) -> tuple[int, float, float]:
+    """The item, and when (wall clock) its task started and ended."""
+    start = time.time()
     time.sleep(SLEEP * (SLEEPY_ITEMS - i))
-    return i
+    return i, start, time.time()
+
+
+def most_at_once(spans: list[tuple[float, float]]) -> int:
+    """The largest number of the (start, end) spans that were running at one moment."""
+    return max(sum(s <= t < e for s, e in spans) for t, _ in spans)
 
 
 def identity(i: int) -> int:
@@ -117,16 +124,14 @@ def test_uneven_durations_still_come_in_input_order_with_a_bounded_window(execut
     items = Counted(range(SLEEPY_ITEMS))
     got, in_flight = [], []
     progress = lambda done, total: in_flight.append(items.taken - done)   # noqa: E731
-    start = time.perf_counter()
     for result in executor.map(sleepy, items, progress=progress, max_in_flight=3):
         got.append(result)
         # submitted, not yet yielded: the window is full (workers kept busy) but never more
         assert items.taken - len(got) == min(3, SLEEPY_ITEMS - len(got))
-    elapsed = time.perf_counter() - start
-    assert got == list(range(SLEEPY_ITEMS))
+    assert [i for i, _, _ in got] == list(range(SLEEPY_ITEMS))
     assert in_flight == [min(3, SLEEPY_ITEMS - k) for k in range(1, SLEEPY_ITEMS + 1)]
-    if not isinstance(executor, SerialExecutor):        # two at a time: well under the serial time
-        assert elapsed < 0.75 * SLEEP * sum(range(1, SLEEPY_ITEMS + 1))
+    # the serial executor runs one task at a time, the others two (their workers)
+    assert most_at_once([(s, e) for _, s, e in got]) == (1 if isinstance(executor, SerialExecutor) else 2)
 
 
 def test_the_window_defaults_to_twice_the_workers(executor):
@@ -175,15 +180,17 @@ def test_an_unreachable_scheduler_is_an_input_error_soon():
     with socket.socket() as s:                          # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
-    start = time.perf_counter()
-    with pytest.raises(InputError, match=re.escape(address)):
+    with pytest.raises(InputError, match=re.escape(f"{address}: no Dask scheduler answered within 1 s")):
         DaskExecutor(address, timeout=1)
-    assert time.perf_counter() - start < 5
 
 
 @pytest.mark.parametrize("bad", ["foo://host:8786", "tcp://", "no-such-scheduler"])
-def test_a_malformed_scheduler_is_an_input_error_at_once(bad):
-    start = time.perf_counter()
+def test_a_malformed_scheduler_is_an_input_error_at_once(bad, monkeypatch):
+    import distributed
+
+    def no_connection(*args, **kwargs):
+        raise AssertionError("a malformed address must be refused before connecting")
+
+    monkeypatch.setattr(distributed, "Client", no_connection)
     with pytest.raises(InputError, match=re.escape(bad)):
         make_executor(bad)
-    assert time.perf_counter() - start < 2

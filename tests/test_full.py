@@ -151,19 +151,18 @@ def test_resume_at_another_resolution_keeps_the_adjustment_and_the_dtm(small_ful
     assert report["resolution_m"] == 0.2
 
 
-@pytest.mark.slow
-def test_a_failed_stage_keeps_the_finished_ones(small_survey, small_full, tmp_path, monkeypatch):
+def test_a_failed_stage_keeps_the_finished_ones(small_survey, tmp_path, monkeypatch):
     import aeromap.pipeline
 
     def broken(*args, **kwargs):
         raise AeromapError("disk full")
 
-    monkeypatch.setattr(aeromap.pipeline, "blended_mosaic", broken)
+    monkeypatch.setattr(aeromap.pipeline, "orthomosaic", broken)
     with pytest.raises(AeromapError):
-        map_small(small_survey, tmp_path)
+        map_small(small_survey, tmp_path, mode=Mode.QUICK)
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["error"] == "disk full" and {"sfm", "terrain"} <= set(report["stages"])
-    assert (tmp_path / "cameras.json").exists() and (tmp_path / "dtm.tif").exists()
+    assert report["error"] == "disk full" and {"photos", "poses", "terrain"} <= set(report["stages"])
+    assert (tmp_path / "stages" / "terrain.json").exists() and (tmp_path / "dtm.tif").exists()
 
 
 @pytest.mark.slow
@@ -175,11 +174,14 @@ def test_dask_cluster_gives_the_local_pool_result(small_survey, small_full, tmp_
 
 
 @pytest.mark.slow
-def test_memory_does_not_grow_with_the_blended_mosaic(small_survey, tmp_path):
-    """4× the output pixels; peak memory (with the worker processes) within 1.5×."""
+def test_memory_does_not_grow_with_the_blended_mosaic(small_survey, small_full, tmp_path):
+    """4× the output pixels; peak memory (with the worker processes) within 1.5×. The poses and
+    DTM of the full run, so that only the blended mosaic differs."""
+    clean, _ = small_full
+    known = ("--cameras", str(clean / "cameras.json"), "--dem", str(clean / "dtm.tif"))
     peaks, pixels = {}, {}
     for res in (0.02, 0.01):
-        stages = map_in_process(small_survey / "images", tmp_path / str(res), res)
+        stages = map_in_process(small_survey / "images", tmp_path / str(res), res, *known)
         peaks[res] = stages["ortho"]["peak_mb"]
         pixels[res] = stages["ortho"]["pixels"]
     print(f"pixels ×{pixels[0.01] / pixels[0.02]:.1f}: ortho peak {peaks[0.02]:.0f} → {peaks[0.01]:.0f} MB")

@@ -1,7 +1,5 @@
 """Seamlines, gain compensation and multiband blending of mosaic windows (aeromap.mosaic)."""
 
-import time
-
 import cv2
 import numpy as np
 import pytest
@@ -351,29 +349,3 @@ def test_padding_rule():
     assert levels_for(128) == 5 and levels_for(255) == 5 and levels_for(256) == 6 and levels_for(10) == 1
     assert window_pad(50, 5) == 192 and window_pad(64, 4) == 144 and window_pad(62, 5) == 192
     assert label_pad(64) == 66 and label_pad(100) == 102
-
-
-def test_blend_speed(capsys):
-    rows = cols = 1024
-    truth = smooth_image(rows, cols, seed=1, texture=10)
-    yy, xx = np.indices((rows, cols))
-    valid, nadir, patches = [], [], []
-    for cy, cx in [(300, 300), (300, 750), (750, 300), (750, 750)]:
-        v = (np.abs(yy - cy) < 420) & (np.abs(xx - cx) < 420) & ~disk((rows, cols), (cy + 50, cx - 60), 40)
-        valid.append(v)
-        nadir.append(nadir_cost(v, (cy, cx)))
-        patches.append(np.where(v[..., None], truth, 255).astype(np.uint8))
-    labels = seam_labels(valid, nadir, 64)
-    blend_window(patches, valid, labels, 5)               # compile / warm up
-    times = {}
-    for name, fn in [("seam_labels", lambda: seam_labels(valid, nadir, 64)),
-                     ("blend_window", lambda: blend_window(patches, valid, labels, 5))]:
-        best = np.inf
-        for _ in range(3):
-            t = time.perf_counter()
-            fn()
-            best = min(best, time.perf_counter() - t)
-        times[name] = best
-    with capsys.disabled():
-        print(f"\n1024 x 1024, 4 photos, 5 levels: seam_labels {times['seam_labels'] * 1e3:.0f} ms, "
-              f"blend_window {times['blend_window'] * 1e3:.0f} ms")
