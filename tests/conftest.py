@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -29,11 +30,23 @@ def shared(*parts: str) -> Path:
 
 
 @pytest.fixture(scope="session")
-def small_survey(tmp_path_factory) -> Path:
+def rendered(tmp_path_factory) -> Callable[[SurveySpec], Path]:
+    """``rendered(spec)``: the folder (images/, truth/) of the survey ``spec``, rendered once per run."""
+    folders: dict[SurveySpec, Path] = {}
+
+    def render(spec: SurveySpec) -> Path:
+        if spec not in folders:
+            folders[spec] = tmp_path_factory.mktemp("survey")
+            simulate(folders[spec], spec)
+        return folders[spec]
+
+    return render
+
+
+@pytest.fixture(scope="session")
+def small_survey(rendered) -> Path:
     """Folder with images/ and truth/ of :data:`SMALL_SURVEY`."""
-    out = tmp_path_factory.mktemp("survey")
-    simulate(out, SMALL_SURVEY)
-    return out
+    return rendered(SMALL_SURVEY)
 
 
 def map_command(images: Path, out: Path, resolution: float, *options: str) -> list[str]:

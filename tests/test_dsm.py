@@ -21,7 +21,7 @@ from aeromap.dsm import (
 from aeromap.errors import ReconstructionError
 from aeromap.execute import ProcessExecutor, SerialExecutor
 from aeromap.frame import Frame
-from aeromap.simulate import SurveySpec, simulate
+from aeromap.simulate import SurveySpec
 from aeromap.terrain import Terrain
 
 #: 2 lines of 5 photos, 800 × 600 px at 60 m (GSD 10 cm); seed 5 puts four buildings (5–10 m)
@@ -39,19 +39,15 @@ TALL_CONFIG = DsmConfig(res=0.25, reduction=1)
 
 
 @pytest.fixture(scope="module")
-def survey(tmp_path_factory):
+def survey(rendered):
     """Frames with the true poses, the true DTM as terrain, the true DSM, and the bounds to map."""
-    out = tmp_path_factory.mktemp("dsm_survey")
-    simulate(out, SPEC)
-    return load_survey(out)
+    return load_survey(rendered(SPEC))
 
 
 @pytest.fixture(scope="module")
-def tall_survey(tmp_path_factory):
+def tall_survey(rendered):
     """:func:`survey` of :data:`TALL_SPEC`."""
-    out = tmp_path_factory.mktemp("dsm_tall_survey")
-    simulate(out, TALL_SPEC)
-    return load_survey(out)
+    return load_survey(rendered(TALL_SPEC))
 
 
 def load_survey(out):

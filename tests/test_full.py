@@ -17,7 +17,7 @@ from aeromap.photos import scan
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import bare_ground, measure_offsets
-from aeromap.simulate import SurveySpec, simulate
+from aeromap.simulate import SurveySpec
 from tests.conftest import map_command, map_in_process, shared
 
 #: ≈ 60 photos, GPS noise 1.5 m, angle noise 1.5° (the simulator's defaults).
@@ -25,9 +25,8 @@ SURVEY = SurveySpec(seed=3, lines=4, photos_per_line=15, image_width=800, image_
 
 
 @pytest.fixture(scope="module")
-def full_map(tmp_path_factory):
-    root = tmp_path_factory.mktemp("full")
-    simulate(root, SURVEY)
+def full_map(rendered):
+    root = rendered(SURVEY)
     report = run_map(root / "images", root / "map", MapConfig(mode=Mode.FULL))
     return root, report
 

@@ -15,7 +15,7 @@ from skimage import measure
 from aeromap.errors import InputError
 from aeromap.judge import SurveyTruth
 from aeromap.pipeline import MapConfig, Mode, run_map
-from aeromap.simulate import SurveySpec, simulate
+from aeromap.simulate import SurveySpec
 from aeromap.terrain import Terrain
 from tests.conftest import shared
 
@@ -24,10 +24,8 @@ TOWN = SurveySpec(building_height=(15.0, 30.0))
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("town")
-    simulate(out, TOWN)
-    return out
+def town(rendered) -> Path:
+    return rendered(TOWN)
 
 
 def _map(town: Path, out: Path, mode: Mode, **options) -> dict:
