@@ -172,11 +172,15 @@ MISTAKES = ["convergence sign flipped", "convergence ignored", "yaw counter-cloc
             "roll sign flipped", "p1, p2 swapped", "pixel centre at (0.5, 0.5)"]
 
 
-@pytest.mark.parametrize(("site", "tags"), photo_cases())
-@pytest.mark.parametrize("mistake", ["none", *MISTAKES])
+def mistake_cases() -> list:
+    """(mistake, site, photo tags): every mistake on every photo it can show in (a roll's sign
+    only where there is a roll)."""
+    return [pytest.param(m, *case.values, id=f"{m}-{case.id}") for m in ["none", *MISTAKES]
+            for case in photo_cases() if m != "roll sign flipped" or case.values[1]["gimbal"]["roll"] != 0.0]
+
+
+@pytest.mark.parametrize(("mistake", "site", "tags"), mistake_cases())
 def test_a_mistake_fails_by_a_clear_margin(mistake, site, tags):
-    if mistake == "roll sign flipped" and tags["gimbal"]["roll"] == 0.0:
-        pytest.skip("no roll in this photo")
     crs = CRS.from_epsg(site["expected_epsg"])
     error = max_pixel_error(mistaken_pixels(mistake, crs, tags, expected_xyz(site)), tags)
     if mistake == "none":
@@ -216,7 +220,7 @@ def test_fixture_is_what_its_script_computes():
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     script.check_documented_cases()
-    assert script.CAMERA == fixture()["camera"]
+    assert fixture()["camera"] == script.CAMERA
     for made, stored in zip((script.build_site(s) for s in script.SITES), sites(), strict=True):
         assert made["expected_epsg"] == stored["expected_epsg"]
         for a, b in zip(made["points"], stored["points"], strict=True):
