@@ -30,6 +30,7 @@ def _turned(frame: Frame, east: float, north: float, degrees: float, ground: flo
     return moved(frame, m, ground)
 
 
+@pytest.mark.slow
 def test_block_offsets_measure_a_known_shift(truth):
     frames, terrain = truth
     frame = frames[1]
@@ -41,6 +42,7 @@ def test_block_offsets_measure_a_known_shift(truth):
     assert np.allclose(np.median(moves, axis=0), [1.2, -0.6], atol=0.05)
 
 
+@pytest.mark.slow
 def test_a_photo_off_its_pose_is_moved_back_onto_its_neighbours(truth):
     frames, terrain = truth
     ground = float(np.nanmedian(terrain.heights))
@@ -58,6 +60,7 @@ def test_a_photo_off_its_pose_is_moved_back_onto_its_neighbours(truth):
     assert np.hypot(*(centre(fixed) - centre(target))) < 0.2
 
 
+@pytest.mark.slow
 def test_refined_live_map_agrees_with_itself_better(small_survey, tmp_path):
     """Tag errors move photos against each other; aligning each to the ones before it leaves
     less of that (on bare ground, once one overall similarity is removed)."""

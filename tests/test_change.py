@@ -144,6 +144,7 @@ def test_szada_scores(tmp_path):
     assert ours["f1"] >= 0.40                 # fails if the default regresses
 
 
+@pytest.mark.slow
 def test_cli(site, tmp_path):
     out, _ = site
     result = CliRunner().invoke(main, ["change", str(out / "t0.tif"), str(out / "t2.tif"), "-o", str(tmp_path),
@@ -155,6 +156,7 @@ def test_cli(site, tmp_path):
     assert bad.exit_code == 1 and "at least two" in bad.stderr
 
 
+@pytest.mark.slow
 def test_pca_projection_by_filters_equals_the_explicit_one():
     from aeromap.change import Classifier, neighbourhoods
 

@@ -20,6 +20,7 @@ def test_every_digit_and_its_variants_has_one_glyph():
     assert len(GLYPHS) == sum(len(shapes) for shapes in _SHAPES.values())   # no two shapes share a code
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("display, at_least", [("led", 22), ("lcd", 16)])
 def test_single_rendered_frames_read_without_help_from_other_frames(display, at_least):
     """24 panels on 24 walls (12 from a still camera, 12 hovering), one frame each: the face
@@ -53,12 +54,14 @@ def _rate(pairs) -> tuple[float, list]:
     return 1 - len(misses) / len(pairs), misses
 
 
+@pytest.mark.slow
 @pytest.mark.needs_shared_data
 def test_gaspump_cropped_photos_read_at_least_95_percent():
     rate, misses = _rate(_gaspump(shared("sevenseg_gaspumpocr", "tests", "single_line")))
     assert rate >= 0.95, misses
 
 
+@pytest.mark.slow
 @pytest.mark.needs_shared_data
 def test_gaspump_uncropped_photos_read_at_least_85_percent():
     rate, misses = _rate(_gaspump(shared("sevenseg_gaspumpocr", "tests", "single_line_not_cropped")))

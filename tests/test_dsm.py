@@ -106,6 +106,7 @@ def measure(dsm: Terrain, frames, dtm: Terrain, truth: Terrain) -> dict:
             "iou": float((truth_mask & found).sum() / (truth_mask | found).sum())}
 
 
+@pytest.mark.slow
 def test_dsm_matches_the_true_surface(survey, result):
     frames, dtm, truth, bounds = survey
     dsm, _ = result
@@ -142,6 +143,7 @@ def measure_tall(dsm: Terrain, frames, dtm: Terrain, truth: Terrain) -> dict:
             "roof_cells": int(roofs.sum()), "ground_cells": int(open_ground.sum())}
 
 
+@pytest.mark.slow
 def test_tall_buildings_have_their_roofs(tall_survey):
     """Roofs near the camera, seen near the photos' edges and with a repeating texture, come out at
     their height, not at the ground's or missing."""
@@ -156,6 +158,7 @@ def test_tall_buildings_have_their_roofs(tall_survey):
     assert m["iou"] > 0.85               # measured 0.96 (0.70)
 
 
+@pytest.mark.slow
 def test_photos_pair_with_their_neighbours_on_either_side(tall_survey):
     """Half-way up to the camera a photo sees half as wide: the top of a tall building near its
     edge is seen by its neighbour on that side only."""
@@ -171,6 +174,7 @@ def test_photos_pair_with_their_neighbours_on_either_side(tall_survey):
                 assert (min(i, j), max(i, j)) in pairs, f"photo {i} is not paired with its neighbour {j}"
 
 
+@pytest.mark.slow
 def test_report_accounts_for_every_cell(result):
     dsm, report = result
     assert report["pairs_matched"] >= 10 and report["pairs_skipped"] == []
@@ -181,6 +185,7 @@ def test_report_accounts_for_every_cell(result):
     assert report["cells_interpolated"] > 0 and report["cells_terrain"] > 0
 
 
+@pytest.mark.slow
 def test_cells_no_pair_sees_take_the_terrain(survey, result):
     _, dtm, _, _ = survey
     dsm, _ = result
@@ -199,6 +204,7 @@ def along_and_across(frames: list[Frame]) -> tuple[tuple[int, int], tuple[int, i
     return (0, along), (0, across)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["along", "across"])
 def test_a_pair_triangulates_the_same_surface_in_either_order(survey, kind):
     frames, dtm, truth, _ = survey
@@ -222,6 +228,7 @@ def test_a_pair_triangulates_the_same_surface_in_either_order(survey, kind):
     assert abs(np.median(diff)) < 0.05 and np.median(np.abs(diff)) < 0.15   # no offset, like noise
 
 
+@pytest.mark.slow
 def test_pairs_are_unique_overlapping_and_in_two_directions(survey):
     frames, dtm, _, _ = survey
     pairs = select_pairs(frames, dtm.z_range, CONFIG)
@@ -234,6 +241,7 @@ def test_pairs_are_unique_overlapping_and_in_two_directions(survey):
     assert (np.linalg.norm(base, axis=1) / 60.0 >= CONFIG.min_base_ratio).all()
 
 
+@pytest.mark.slow
 def test_an_undecodable_photo_is_skipped_and_reported(survey, tmp_path):
     frames, dtm, _, bounds = survey
     bad = tmp_path / frames[1].name
@@ -247,6 +255,7 @@ def test_an_undecodable_photo_is_skipped_and_reported(survey, tmp_path):
         assert bad.name in skipped["pair"] and "cannot decode" in skipped["reason"]
 
 
+@pytest.mark.slow
 def test_pairs_matched_in_worker_processes_give_the_same_dsm(survey):
     frames, dtm, _, bounds = survey
     config = DsmConfig(res=0.5, max_object_height=20.0)
@@ -258,6 +267,7 @@ def test_pairs_matched_in_worker_processes_give_the_same_dsm(survey):
     np.testing.assert_array_equal(there.heights, here.heights)
 
 
+@pytest.mark.slow
 def test_no_pair_to_match_is_an_error(survey, tmp_path):
     frames, dtm, _, bounds = survey
     with pytest.raises(ReconstructionError, match="no pair"):

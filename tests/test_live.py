@@ -42,6 +42,7 @@ def live_map(small_survey, tmp_path_factory) -> tuple[Path, LiveMap]:
     return out, live
 
 
+@pytest.mark.slow
 def test_live_map_equals_the_batch_quick_map(small_survey, live_map, tmp_path):
     out, live = live_map
     batch = run_map(small_survey / "images", tmp_path / "batch", MapConfig(Mode.QUICK))
@@ -133,6 +134,7 @@ def test_restart_continues_where_it_stopped(small_survey, live_map, tmp_path):
         assert np.array_equal(_pixels(uninterrupted[key]), _pixels(resumed[key])), f"{key} differs"
 
 
+@pytest.mark.slow
 def test_watch_waits_for_photos_to_land_and_skips_bad_ones(small_survey, tmp_path):
     watch, out = tmp_path / "watch", tmp_path / "out"
     watch.mkdir()

@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 import rasterio
 from click.testing import CliRunner
 from rasterio.windows import Window
@@ -66,6 +67,7 @@ def test_change_overlay_colours_changes_only(tmp_path):
     assert (rgba[3][change != 1] == 0).all()
 
 
+@pytest.mark.slow
 def test_tiles_command_writes_layers_archives_and_viewer(cog, tmp_path):  # noqa: F811
     grid = Grid(rasterio.crs.CRS.from_string(CRS_UTM), LEFT, TOP, 1.0, (150, 180))
     write_heights(tmp_path / "dtm.tif", np.fromfunction(lambda r, c: np.sin(c / 9) * 3, grid.shape), grid)

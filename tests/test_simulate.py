@@ -37,6 +37,7 @@ def test_tags_carry_the_stated_noise(small_survey):
     assert (photos[0].width, photos[0].height) == (800, 600)
 
 
+@pytest.mark.slow
 def test_same_seed_same_survey(tmp_path, small_survey):
     spec = SurveySpec(**{**SMALL_SURVEY.__dict__, "lines": 1, "photos_per_line": 2})
     a, b = simulate(tmp_path / "a", spec), simulate(tmp_path / "b", spec)

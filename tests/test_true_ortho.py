@@ -19,6 +19,9 @@ from aeromap.simulate import SurveySpec
 from aeromap.terrain import Terrain
 from tests.conftest import shared
 
+#: A town of 30 photos mapped in several modes, and real data: all of it takes minutes.
+pytestmark = pytest.mark.slow
+
 #: 30 photos from 60 m over 14 buildings 15–30 m tall: a quarter to half the flight height.
 TOWN = SurveySpec(building_height=(15.0, 30.0))
 

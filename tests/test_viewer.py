@@ -22,8 +22,8 @@ from aeromap.web.viewer import Layer, write_layers, write_viewer
 
 CHROMIUM = Path(os.environ.get("AEROMAP_CHROMIUM", "/usr/bin/chromium"))
 
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (apt-get install chromium, or set $AEROMAP_CHROMIUM)")
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(     # a browser per module: slow
+    not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (apt-get install chromium, or set $AEROMAP_CHROMIUM)")]
 sync_api = pytest.importorskip(
     "playwright.sync_api", reason="the playwright package is not installed (pip install playwright)")
 

@@ -48,6 +48,7 @@ def brute_force(grid: Grid, camera: np.ndarray, heights: np.ndarray, step: float
     return out
 
 
+@pytest.mark.slow
 def test_blind_spots_match_a_brute_force_march(dsm):
     camera = np.array([40.0, 80.0, 90.0])
     grid = Grid(CRS_UTM, 50.0, 150.0, 0.1, (500, 500))
