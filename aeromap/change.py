@@ -26,6 +26,7 @@ from __future__ import annotations
 import enum
 import json
 import logging
+import numbers
 import threading
 import time
 import warnings
@@ -61,6 +62,11 @@ MARGIN = 32
 CHANGE_RATIO = 3.5
 #: a stand-in CRS for plain (not georeferenced) images: pixel (col, row) → (col, −row)
 PLAIN_CRS = "EPSG:3857"
+#: largest neighbourhood side: the PCA's h² features × 200 000 samples stay in memory, and the
+#: filters' reach (h / 2) within MARGIN
+MAX_H = 16
+#: most k-means clusters
+MAX_K = 16
 
 
 class Method(str, enum.Enum):
@@ -82,6 +88,18 @@ class ChangeConfig:
     sample_windows: int = 4     # windows the PCA and k-means are fitted on …
     sample_size: int = 1024     # … of at most this many pixels a side
     coregister: bool = True     # measure and remove a residual shift
+
+    def __post_init__(self) -> None:
+        """Refuse options out of range: :class:`InputError` naming the field and its value."""
+        ranges = {"h": (1, MAX_H), "k": (2, MAX_K), "radius": (0, MARGIN), "min_area_px": (0, None),
+                  "block": (64, None), "sample_windows": (1, None), "sample_size": (64, None)}
+        for name, (low, high) in ranges.items():
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Integral) or value < low or (high is not None and value > high):
+                expected = f"an integer from {low} to {high}" if high is not None else f"an integer ≥ {low}"
+                raise InputError(f"{name}={value!r}: should be {expected}")
+        if not 0 < self.variance <= 1:
+            raise InputError(f"variance={self.variance!r}: should be a fraction in (0, 1]")
 
 
 # ------------------------------------------------------------------------------ alignment

@@ -1,10 +1,12 @@
 """The ``aeromap`` command line: thin commands, one library call each.
 
-Library errors (:class:`~aeromap.errors.AeromapError`) become one line on stderr and exit code 1.
+Library errors (:class:`~aeromap.errors.AeromapError`) and click's usage errors (a bad or missing
+option) become one line on stderr and exit code 1.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -35,9 +37,34 @@ def friendly_errors(command):
         except KeyboardInterrupt:
             raise click.ClickException("interrupted; finished stages are kept in the output folder")
         except OSError as exc:
-            raise click.ClickException(f"{exc.filename or ''}: {exc.strerror or exc}") from exc
+            message = f"{exc.filename}: {exc.strerror or exc}" if exc.filename else str(exc)
+            raise click.ClickException(message) from exc
 
     return wrapper
+
+
+@contextlib.contextmanager
+def _usage_in_one_line():
+    """Click's usage errors as one "Error: …" line and exit code 1, not usage, hint and code 2."""
+    try:
+        yield
+    except getattr(click.exceptions, "NoArgsIsHelpError", ()):    # bare ``aeromap``: the help
+        raise
+    except click.UsageError as exc:
+        hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+        raise click.ClickException(exc.format_message().rstrip(".") + hint) from exc
+
+
+class OneLineErrors(click.Group):
+    """The ``aeromap`` group: a bad option of any command is one line on stderr and exit code 1."""
+
+    def make_context(self, *args, **kwargs):       # the group's own options
+        with _usage_in_one_line():
+            return super().make_context(*args, **kwargs)
+
+    def invoke(self, ctx):                          # the command's name, options and callback
+        with _usage_in_one_line():
+            return super().invoke(ctx)
 
 
 class StageProgress:
@@ -50,19 +77,21 @@ class StageProgress:
         self.tasks: dict[str, int] = {}
 
     def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.tasks:               # shown from the first stage on: an early error stays one line
+            self.bars.start()
         if stage not in self.tasks:
             self.tasks[stage] = self.bars.add_task(stage, total=total)
         self.bars.update(self.tasks[stage], completed=done, total=total)
 
     def __enter__(self):
-        self.bars.__enter__()
         return self
 
     def __exit__(self, *exc):
-        self.bars.__exit__(*exc)
+        if self.tasks:
+            self.bars.stop()
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="aeromap")
 @click.option("-v", "--verbose", is_flag=True, help="Log each stage's details.")
 def main(verbose: bool) -> None:
@@ -168,8 +197,6 @@ def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: f
     from aeromap.simulate import SurveySpec
     from aeromap.simulate import simulate as run
 
-    if not 0 <= building_height[0] <= building_height[1] < altitude:
-        raise click.BadParameter("need 0 ≤ MIN ≤ MAX < the flight altitude", param_hint="--building-height")
     spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude,
                       buildings=buildings, building_height=building_height)
     with StageProgress() as bars:
@@ -317,7 +344,7 @@ def plan(area: Path, out: Path, camera, sensor, focal, image, altitude, gsd, fro
 
     if camera:
         cam = CameraSpec.from_model(camera)
-    elif sensor and focal and image:
+    elif sensor is not None and focal is not None and image is not None:
         try:
             width, height = (int(v) for v in image.lower().split("x"))
         except ValueError:
@@ -429,8 +456,6 @@ def tiles(ortho: Path, out: Path, dem, change, ext: str, pmtiles: bool, workers,
     """
     from aeromap.web.publish import publish
 
-    if not ortho.is_file():
-        raise click.ClickException(f"{ortho}: file not found")
     with StageProgress(not quiet) as bars:
         report = publish(ortho, out, dem, change, ext, pmtiles, workers, bars)
     for layer, info in report.items():
@@ -502,8 +527,9 @@ def demo(out: Path, seed: int) -> None:
     from aeromap.quality import measure_offsets
     from aeromap.simulate import SurveySpec, simulate as render
 
+    spec = SurveySpec(seed=seed)
     with StageProgress() as bars:
-        render(out, SurveySpec(seed=seed), progress=lambda i, n: bars("render", i, n))
+        render(out, spec, progress=lambda i, n: bars("render", i, n))
         report = run_map(out / "images", out / "map", MapConfig(), bars)
     _summarise(report, out / "map")
     offsets = measure_offsets(out / "map" / "orthophoto.tif", out / "truth" / "ortho.tif")

@@ -82,6 +82,10 @@ def check_coverage(photos_dir, ground_height: float | None = None, area_lonlat=N
     if z is None:
         raise InputError("the photos carry no relative altitude: give --ground-height METRES")
     frames = frames_from_tags(found.photos, crs, takeoff, [])
+    below = [f.name for f in frames if f.pose.C[2] <= z]
+    if below:
+        raise InputError(f"{below[0]}{f' and {len(below) - 1} more' if len(below) > 1 else ''}: the camera is "
+                         f"not above the ground at {z:.1f} m (check --ground-height)")
     footprints = [footprint_polygon(f, z) for f in frames]
     overlaps = _neighbour_overlaps(frames, footprints)
     photos = [PhotoCoverage(f.name, fp, (f.pose.C[2] - z) / f.camera.fx, front, side)

@@ -30,7 +30,7 @@ from numba import njit
 from scipy import ndimage
 
 from aeromap.camera import Camera, CameraModel, Pose
-from aeromap.errors import ReconstructionError
+from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import Executor, SerialExecutor
 from aeromap.frame import Frame, PhotoCache, border_pixels, footprint, ground_points
 from aeromap.rasters import Grid
@@ -74,13 +74,19 @@ class DsmConfig:
                                     # take the terrain
 
     def __post_init__(self) -> None:
-        if self.reduction not in (1, 2, 4, 8) or self.block_size < 3 or self.block_size % 2 == 0:
-            raise ValueError(f"DSM matching needs a reduction of 1, 2, 4 or 8 and an odd block size "
-                             f">= 3, not {self.reduction} and {self.block_size}")
+        """Refuse settings the matcher cannot use: :class:`InputError` naming the field and its value."""
+        if self.reduction not in (1, 2, 4, 8):
+            raise InputError(f"reduction={self.reduction!r}: DSM matching decodes the photos at 1/1, 1/2, 1/4 or 1/8")
+        if self.block_size < 3 or self.block_size % 2 == 0:
+            raise InputError(f"block_size={self.block_size!r}: DSM matching needs an odd block size ≥ 3")
         if self.band < 16 or self.band % 16:
-            raise ValueError(f"DSM matching needs a band of disparities that is a multiple of 16, not {self.band}")
-        if self.neighbours < 1 or (self.res is not None and self.res <= 0):
-            raise ValueError(f"DSM matching needs neighbours >= 1 and res > 0: {self}")
+            raise InputError(f"band={self.band!r}: DSM matching needs a band of disparities that is a multiple of 16")
+        if self.neighbours < 1:
+            raise InputError(f"neighbours={self.neighbours!r}: DSM matching needs at least 1")
+        if self.res is not None and not 0 < self.res < float("inf"):
+            raise InputError(f"res={self.res!r}: the DSM cell size should be a positive number of metres")
+        if not 0 < self.res_per_gsd < float("inf"):
+            raise InputError(f"res_per_gsd={self.res_per_gsd!r}: should be a positive number")
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,3 @@ class GeoError(AeromapError):
 
 class ReconstructionError(AeromapError):
     """Poses or terrain could not be estimated from the photos."""
-
-
-class AeromapWarning(UserWarning):
-    """Something is off but the work goes on (a photo skipped, a fallback used)."""

@@ -24,6 +24,7 @@ import logging
 import signal
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -33,11 +34,13 @@ import cv2
 import morecantile
 import numpy as np
 import numba
+import rasterio
+import rasterio.errors
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
 from aeromap.align import SlidingWindow
-from aeromap.errors import IncompletePhotoError, InputError, PhotoError
+from aeromap.errors import GeoError, IncompletePhotoError, InputError, PhotoError
 from aeromap.geodesy import site_crs
 from aeromap.frame import Frame, PhotoCache, footprint, project_pixels, reduction_for
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
@@ -56,6 +59,8 @@ PYRAMID_LEVELS = 7
 LATTICE_STEP = 8
 #: A truncated photo written to less than this many seconds ago may still be being written.
 WRITE_PAUSE_S = 5.0
+#: Highest top zoom (the viewer's).
+MAX_ZOOM = 30
 
 
 @dataclass(frozen=True)
@@ -70,6 +75,23 @@ class LiveConfig:
     ext: str = "png"
     cache_mb: float = 400.0             # decoded tiles kept in memory
     refine: bool = False                # shift each photo onto its neighbours (aeromap.align)
+
+    def check(self) -> None:
+        """Fail before any photo if the DEM is missing or an option is out of range."""
+        if self.dem is not None:
+            if not Path(self.dem).is_file():
+                raise InputError(f"{self.dem}: DEM file not found")
+            try:                                  # else each photo would be refused, one by one
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
+                    with rasterio.open(self.dem) as src:
+                        crs = src.crs
+            except rasterio.errors.RasterioIOError as exc:
+                raise InputError(f"{self.dem}: cannot read the DEM ({exc})") from exc
+            if crs is None:
+                raise GeoError(f"{self.dem}: the DEM has no CRS")
+        if self.zoom is not None and not 0 <= self.zoom <= MAX_ZOOM:
+            raise InputError(f"--zoom {self.zoom}: should be a web-map zoom from 0 to {MAX_ZOOM}")
 
 
 @dataclass
@@ -118,6 +140,7 @@ class LiveMap:
     """A live map in the folder ``out``: add photos one at a time (or :meth:`watch` a folder)."""
 
     def __init__(self, out, config: LiveConfig = LiveConfig()):
+        config.check()
         self.out = Path(out)
         self.config = config
         self.state_path = self.out / "live" / "state.json"
@@ -288,6 +311,8 @@ class LiveMap:
         folder = Path(folder)
         if not folder.is_dir():
             raise InputError(f"{folder}: not a folder")
+        if idle_exit_s is not None and not idle_exit_s >= 0:
+            raise InputError(f"--idle-exit {idle_exit_s}: should be a number of seconds ≥ 0")
         stop = stop or threading.Event()
         idle_since = time.monotonic()
         for path in _landed(folder, self.state, self.config.poll_s, stop):

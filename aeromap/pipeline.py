@@ -55,6 +55,10 @@ class Mode(str, enum.Enum):
         return cls.QUICK if value == "fast" else None
 
 
+#: How many times finer than the photos' GSD an output pixel may be.
+MAX_OVERSAMPLING = 10
+
+
 @dataclass(frozen=True)
 class MapConfig:
     """Options of ``aeromap map``."""
@@ -82,8 +86,10 @@ class MapConfig:
                 raise InputError(f"{path}: {label} file not found")
         if self.dsm is not None and self.mode is not Mode.TRUE:
             raise InputError("--dsm is for --mode true (an ordinary orthophoto over a DSM leaves ghosts)")
-        if self.resolution is not None and self.resolution <= 0:
+        if self.resolution is not None and not 0 < self.resolution < np.inf:
             raise InputError(f"--resolution must be positive, got {self.resolution}")
+        if self.ground_height is not None and not np.isfinite(self.ground_height):
+            raise InputError(f"--ground-height must be a number of metres, got {self.ground_height}")
 
 
 # ---------------------------------------------------------------------------------- terrain
@@ -266,4 +272,7 @@ def output_grid(frames: list[Frame], terrain: Terrain, resolution: float | None)
     gsd = float(np.median([(f.pose.C[2] - z) / f.camera.fx for f in frames]))
     if gsd <= 0:
         raise InputError(f"the cameras are not above the terrain (terrain at {z:.1f} m)")
+    if resolution is not None and resolution * MAX_OVERSAMPLING < gsd:
+        raise InputError(f"--resolution {resolution:g} m is more than {MAX_OVERSAMPLING} times finer than "
+                         f"the photos' GSD ({gsd:.2g} m)")
     return Grid.covering(terrain.grid.crs, bounds, resolution or float(f"{gsd:.2g}")), gsd

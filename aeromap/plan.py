@@ -26,6 +26,9 @@ from aeromap.errors import InputError
 from aeromap.geodesy import geometry_to_site, grid_convergence, utm_crs, world_to_lla
 from aeromap.rasters import atomic_path
 
+#: Most photos a plan may hold (a grid of more means an altitude or GSD far too small for the area).
+MAX_PHOTOS = 1_000_000
+
 #: Known drone cameras: sensor width (mm), focal length (mm), image width × height (px).
 CAMERAS = {
     "FC300S": (6.17, 3.61, 4000, 3000),     # Phantom 3 Standard / Advanced
@@ -48,6 +51,13 @@ class CameraSpec:
     width: int
     height: int
 
+    def __post_init__(self) -> None:
+        for name, value in (("sensor width", self.sensor_width_mm), ("focal length", self.focal_mm)):
+            if not 0 < value < math.inf:
+                raise InputError(f"{name} {value!r} mm: should be a positive number of millimetres")
+        if not (self.width >= 1 and self.height >= 1):
+            raise InputError(f"image size {self.width}x{self.height}: should be positive WIDTHxHEIGHT in pixels")
+
     @classmethod
     def from_model(cls, name: str) -> "CameraSpec":
         key = name.strip().upper()
@@ -62,6 +72,8 @@ class CameraSpec:
 
     def altitude_for(self, gsd: float) -> float:
         """Height above ground (m) that gives ``gsd`` m/px."""
+        if not 0 < gsd < math.inf:
+            raise InputError(f"GSD {gsd!r} m/px: should be a positive number")
         return gsd * self.focal_mm * self.width / self.sensor_width_mm
 
     def footprint(self, altitude: float) -> tuple[float, float]:
@@ -87,8 +99,9 @@ class PlanSpec:
     def __post_init__(self) -> None:
         if not 0 <= self.front < 1 or not 0 <= self.side < 1:
             raise InputError(f"overlaps must be in [0, 1): front {self.front}, side {self.side}")
-        if self.altitude <= 0 or self.speed <= 0 or self.battery_min <= 0:
-            raise InputError("altitude, speed and battery time must be positive")
+        for name, value in (("altitude", self.altitude), ("speed", self.speed), ("battery", self.battery_min)):
+            if not 0 < value < math.inf:
+                raise InputError(f"{name} must be a positive number, got {value}")
         if not 0 <= self.reserve < 1:
             raise InputError(f"reserve must be in [0, 1), got {self.reserve}")
 
@@ -199,6 +212,10 @@ def plan_survey(area_lonlat, camera: CameraSpec, spec: PlanSpec) -> Plan:
     origin = area.centroid
     turned = affinity.rotate(area, -angle, origin=origin)     # flight lines along x
     minx, miny, maxx, maxy = turned.bounds
+    grid = ((maxy - miny + across) / spacing + 1) * ((maxx - minx + along) / step + 1)
+    if grid > MAX_PHOTOS:
+        raise InputError(f"altitude {spec.altitude:g} m: the area would take about {grid:.2g} photos, more "
+                         f"than {MAX_PHOTOS:,}; fly higher (a larger --altitude or --gsd) or split the area")
     ys = _stations(miny, maxy, across, spacing)
     xs = _stations(minx, maxx, along, step)
     shapely.prepare(turned)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import datetime, timedelta
@@ -24,6 +25,7 @@ from numba import njit, prange
 from PIL import Image
 
 from aeromap.camera import Camera, Pose, save_cameras
+from aeromap.errors import InputError
 from aeromap.geodesy import grid_convergence, lla_to_world, utm_crs, world_to_lla, ypr_to_R_wc
 from aeromap.rasters import Grid, write_heights, write_rgb
 
@@ -62,6 +64,22 @@ class SurveySpec:
     noise_dn: float = 2.0              # image noise, digital numbers
     margin: float = 12.0               # scene beyond the footprints
 
+    def __post_init__(self) -> None:
+        """Refuse what cannot be simulated: :class:`InputError` naming the field and its value."""
+        for name, least in (("seed", 0), ("lines", 1), ("photos_per_line", 1), ("buildings", 0), ("trees", 0)):
+            if getattr(self, name) < least:
+                raise InputError(f"{name}={getattr(self, name)}: should be at least {least}")
+        for name in ("altitude", "focal_35mm", "texture_res", "dsm_res"):
+            if not 0 < getattr(self, name) < math.inf:
+                raise InputError(f"{name}={getattr(self, name)}: should be a positive number")
+        for name in ("front_overlap", "side_overlap"):
+            if not 0 <= getattr(self, name) < 1:
+                raise InputError(f"{name}={getattr(self, name)}: should be in [0, 1)")
+        low, high = self.building_height
+        if not 0 <= low <= high < self.altitude:
+            raise InputError(f"building_height={tuple(self.building_height)}: should be MIN MAX with "
+                             f"0 ≤ MIN ≤ MAX < the altitude ({self.altitude:g} m)")
+
     @property
     def camera(self) -> Camera:
         """The true camera (with distortion)."""
@@ -82,6 +100,8 @@ class SurveySpec:
 
 #: DSM cells per block of the ray-caster's max-height grid.
 COARSE_BLOCK = 8
+#: Largest true orthophoto (texture pixels) a simulation draws: ≈ 1.2 GB of RGB.
+MAX_SCENE_PIXELS = 400_000_000
 
 
 @dataclass(frozen=True)
@@ -448,8 +468,6 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
     spec's own lawnmower (``lat``, ``lon``, ``lines``, ``photos_per_line`` are then unused).
     """
     out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "truth").mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(spec.seed + 1)
     if stations_lla is None:
         crs = utm_crs(spec.lat, spec.lon)
@@ -461,6 +479,13 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
     reach = max(spec.footprint) * 0.75 + spec.margin            # half a diagonal, and the margin
     bounds = (stations[:, 0].min() - reach, stations[:, 1].min() - reach,
               stations[:, 0].max() + reach, stations[:, 1].max() + reach)
+    rows, cols = Grid.covering(crs, bounds, spec.texture_res).shape
+    if rows * cols > MAX_SCENE_PIXELS:
+        raise InputError(f"{len(stations)} photos: the scene would be {rows} × {cols} px at texture_res="
+                         f"{spec.texture_res:g} m, more than {MAX_SCENE_PIXELS:,}; simulate fewer lines or "
+                         "photos per line")
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "truth").mkdir(parents=True, exist_ok=True)
     scene = make_scene(spec, bounds, crs)
     takeoff_z = float(_sample_heights(scene, stations[0, 0], stations[0, 1]))
     shots = plan_shots(spec, crs, stations, takeoff_z, rng)

@@ -8,6 +8,7 @@ the ortho kernels, so no window has to resample the DEM again.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import rasterio
 import scipy.sparse as sparse
 from numba import njit
 from rasterio.enums import Resampling
+from rasterio.errors import NotGeoreferencedWarning
 from rasterio.warp import calculate_default_transform, reproject
 from scipy.sparse.linalg import splu
 from scipy.spatial import ConvexHull, QhullError
@@ -47,7 +49,10 @@ class Terrain:
     def from_dem(cls, path: str | Path, crs) -> "Terrain":
         """Read a DEM (any CRS, resolution) and reproject it once into ``crs`` at its resolution."""
         try:
-            with rasterio.open(path) as src:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", NotGeoreferencedWarning)     # said below, in one line
+                src = rasterio.open(path)
+            with src:
                 if src.crs is None:
                     raise GeoError(f"{path}: the DEM has no CRS")
                 transform, width, height = calculate_default_transform(
@@ -190,11 +195,14 @@ def fit_dtm(xyz: np.ndarray, crs, res: float, bounds: tuple[float, float, float,
     above the tolerance / below the cap at the end), ``rms_ground_m`` (residuals of the others),
     ``iterations`` (solves on the full grid), ``coarse_iterations`` (seeds, then coarser grids),
     ``converged``, ``grid_shape`` (rows, cols), ``res_m``.
-    Raises ``ValueError`` for a bad array, parameter or grid, :class:`ReconstructionError` when
-    fewer than :data:`MIN_DTM_POINTS` usable points remain.
+    Raises ``ValueError`` for a bad array, :class:`InputError` for a bad parameter or grid,
+    :class:`ReconstructionError` when fewer than :data:`MIN_DTM_POINTS` usable points remain.
     """
-    if not (res > 0 and smoothness > 0 and above_tolerance > 0 and iterations >= 1):
-        raise ValueError("fit_dtm needs res > 0, smoothness > 0, above_tolerance > 0 and iterations >= 1")
+    for name, value in (("res", res), ("smoothness", smoothness), ("above_tolerance", above_tolerance)):
+        if not 0 < value < np.inf:
+            raise InputError(f"fit_dtm: {name}={value!r} should be a positive number")
+    if iterations < 1:
+        raise InputError(f"fit_dtm: iterations={iterations!r} should be at least 1")
     points = _finite_points(xyz)
     grid = _dtm_grid(crs, points, res, bounds)
     points = points[:, _inside(grid, points)]
@@ -226,9 +234,11 @@ def _dtm_grid(crs, points: np.ndarray, res: float, bounds: tuple[float, float, f
     grid = Grid.covering(crs, bounds, res)
     rows, cols = grid.shape
     if min(rows, cols) < 3:
-        raise ValueError(f"the DTM grid must be at least 3 × 3 cells, got {rows} × {cols}: use a smaller res")
+        raise InputError(f"the DTM grid must be at least 3 × 3 cells, got {rows} × {cols} at res={res:g} m: "
+                         "use a smaller res")
     if rows * cols > MAX_DTM_NODES:
-        raise ValueError(f"a {rows} × {cols} DTM grid is too large for sparse points: use a coarser res")
+        raise InputError(f"a {rows} × {cols} DTM grid (res={res:g} m) is too large for sparse points, more than "
+                         f"{MAX_DTM_NODES:,} cells: use a coarser res")
     return grid
 
 

@@ -43,6 +43,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from aeromap.errors import InputError
+
 #: Segment names in drawing order; index 7 of a digit's elements is its decimal point.
 SEGMENT_NAMES = "abcdefg"
 
@@ -100,6 +102,9 @@ class PanelSpec:
     #: Probability per frame that a random subset of the lit segments is dark (LED multiplexing,
     #: refresh flicker): a reader must integrate over frames.
     blank_segments: float = 0.0
+
+    def __post_init__(self) -> None:
+        _validate(self)
 
 
 @dataclass(frozen=True)
@@ -847,21 +852,26 @@ def _corners(layout: _Layout, traj: _Trajectory, t: int) -> np.ndarray:
 
 
 def _validate(spec: PanelSpec) -> None:
+    """:class:`InputError` naming the field of ``spec`` that cannot be rendered, and its value."""
     if spec.display not in ("led", "lcd"):
-        raise ValueError(f"display must be 'led' or 'lcd', not {spec.display!r}")
+        raise InputError(f"display must be 'led' or 'lcd', not {spec.display!r}")
     if spec.motion not in ("static", "moving"):
-        raise ValueError(f"motion must be 'static' or 'moving', not {spec.motion!r}")
-    if spec.digits < 1 or spec.frames_per_period < 1 or spec.periods < 1:
-        raise ValueError("digits, frames_per_period and periods must be ≥ 1")
+        raise InputError(f"motion must be 'static' or 'moving', not {spec.motion!r}")
+    for name in ("digits", "frames_per_period", "periods"):
+        if getattr(spec, name) < 1:
+            raise InputError(f"{name}={getattr(spec, name)}: should be at least 1")
+    if spec.seed < 0:
+        raise InputError(f"seed={spec.seed}: should be at least 0")
     if spec.width < 32 or spec.height < 32 or not 0 < spec.panel_height <= 0.8:
-        raise ValueError("frame must be ≥ 32 px and panel_height in (0, 0.8]")
+        raise InputError(f"frame must be ≥ 32 px and panel_height in (0, 0.8], not {spec.width} × "
+                         f"{spec.height} px and {spec.panel_height}")
     if not 0 <= spec.tilt_deg <= 40 or not 0 <= spec.slant_deg <= 20:
-        raise ValueError("tilt_deg must be in [0, 40] and slant_deg in [0, 20]")
+        raise InputError(f"tilt_deg must be in [0, 40] and slant_deg in [0, 20], not {spec.tilt_deg} "
+                         f"and {spec.slant_deg}")
 
 
 def panel_sequence(spec: PanelSpec = PanelSpec()) -> Iterator[PanelFrame]:
     """The frames of ``spec``: ``frames_per_period × periods`` of them, rendered lazily."""
-    _validate(spec)
     scene, reads, motion, flicker, noise = (np.random.default_rng(s)
                                             for s in np.random.SeedSequence(spec.seed).spawn(5))
     style = _style(scene, spec)
