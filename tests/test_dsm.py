@@ -8,16 +8,7 @@ import pytest
 from scipy import ndimage
 
 from aeromap.camera import load_cameras
-from aeromap.dsm import (
-    DsmConfig,
-    PairTask,
-    dsm_from_photos,
-    fill_holes,
-    match,
-    match_pair,
-    search_heights,
-    select_pairs,
-)
+from aeromap.dsm import DsmConfig, PairTask, dsm_from_photos, fill_holes, match, match_pair, search_heights, select_pairs
 from aeromap.errors import ReconstructionError
 from aeromap.execute import ProcessExecutor, SerialExecutor
 from aeromap.frame import Frame

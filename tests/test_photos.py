@@ -14,17 +14,7 @@ from PIL import Image
 from PIL.TiffImagePlugin import IFDRational
 
 from aeromap.errors import InputError, PhotoError
-from aeromap.photos import (
-    NO_GPS,
-    Attitude,
-    Photo,
-    Rejected,
-    Scan,
-    is_thermal,
-    parse_xmp,
-    read_photo,
-    scan,
-)
+from aeromap.photos import NO_GPS, Attitude, Photo, Rejected, Scan, is_thermal, parse_xmp, read_photo, scan
 from tests.conftest import shared as shared_path
 
 

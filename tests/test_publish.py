@@ -14,14 +14,7 @@ from test_tiles import CRS_UTM, LEFT, TOP, cog  # noqa: F401  (the RGBA COG fixt
 
 from aeromap.cli import main
 from aeromap.rasters import Grid, write_heights
-from aeromap.web.publish import (
-    CHANGE_RGBA,
-    SUN_ALTITUDE,
-    SUN_AZIMUTH,
-    hillshade,
-    write_change_overlay,
-    write_hillshade,
-)
+from aeromap.web.publish import CHANGE_RGBA, SUN_ALTITUDE, SUN_AZIMUTH, hillshade, write_change_overlay, write_hillshade
 
 
 def test_hillshade_of_a_tilted_plane_is_its_lambert_shade():
