@@ -63,7 +63,7 @@ def large_pair(folder: Path, mpx: float) -> tuple[Path, Path]:
 def pooled(pairs, method: Method, out: Path) -> dict:
     total = np.zeros(4, int)
     for i, (a, b, gt) in enumerate(pairs):
-        run_change([a, b], out / str(i), ChangeConfig(method))
+        run_change([a, b], out / str(i), ChangeConfig(method=method))
         with rasterio.open(out / str(i) / "change.tif") as src:
             found = src.read(1) == 1
         truth = cv2.imread(str(gt), cv2.IMREAD_GRAYSCALE) > 128

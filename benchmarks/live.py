@@ -97,7 +97,7 @@ def main() -> None:
     images = sorted((survey / "images").glob("*.JPG"))
 
     t0 = time.perf_counter()
-    batch = run_map(survey / "images", args.work / "batch", MapConfig(Mode.QUICK))
+    batch = run_map(survey / "images", args.work / "batch", MapConfig(mode=Mode.QUICK))
     batch_s = time.perf_counter() - t0
     gsd = batch["gsd_m"]
     truth = survey / "truth"

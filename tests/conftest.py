@@ -65,11 +65,17 @@ def map_in_process(images: Path, out: Path, resolution: float, *options: str) ->
 _MEASURED: list[str] = []
 
 
-@pytest.fixture(scope="session")
-def measured():
+@pytest.fixture()
+def measured(request):
     """``measured(line)`` adds a line to the "measured" section printed at the end of the run
-    (side-by-side comparisons worth reading even when every test passes)."""
-    return _MEASURED.append
+    (side-by-side comparisons worth reading even when every test passes). The line travels with
+    the test's report, so it reaches the summary from xdist's worker processes too."""
+    return lambda line: request.node.user_properties.append(("measured", line))
+
+
+def pytest_runtest_logreport(report):
+    if report.when == "call":
+        _MEASURED.extend(value for key, value in report.user_properties if key == "measured")
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -45,7 +45,7 @@ def live_map(small_survey, tmp_path_factory) -> tuple[Path, LiveMap]:
 @pytest.mark.slow
 def test_live_map_equals_the_batch_quick_map(small_survey, live_map, tmp_path):
     out, live = live_map
-    batch = run_map(small_survey / "images", tmp_path / "batch", MapConfig(Mode.QUICK))
+    batch = run_map(small_survey / "images", tmp_path / "batch", MapConfig(mode=Mode.QUICK))
     offsets = measure_offsets(out / "orthophoto.tif", tmp_path / "batch" / "orthophoto.tif", res=batch["gsd_m"],
                               block=128)
     assert len(offsets.shifts) >= 20
