@@ -1,5 +1,5 @@
-"""Full mode end to end: bundle adjustment, fitted DTM and blended mosaic against the truth and
-against NodeODM; resume after a kill; Dask gives the local pool's result; bounded memory."""
+"""Full mode end to end: bundle adjustment, fitted DTM and blended mosaic against the truth; resume
+after a kill; Dask gives the local pool's result; bounded memory (real data: test_full_real.py)."""
 
 import json
 import shutil
@@ -18,7 +18,7 @@ from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import bare_ground, measure_offsets
 from aeromap.simulate import SurveySpec
-from tests.conftest import map_command, map_in_process, shared
+from tests.conftest import map_command, map_in_process
 
 #: ≈ 60 photos, GPS noise 1.5 m, angle noise 1.5° (the simulator's defaults).
 SURVEY = SurveySpec(seed=3, lines=4, photos_per_line=15, image_width=800, image_height=600, altitude=50.0)
@@ -186,32 +186,3 @@ def test_memory_does_not_grow_with_the_blended_mosaic(small_survey, small_full, 
     print(f"pixels ×{pixels[0.01] / pixels[0.02]:.1f}: ortho peak {peaks[0.02]:.0f} → {peaks[0.01]:.0f} MB")
     assert pixels[0.01] >= 3.9 * pixels[0.02]
     assert peaks[0.01] <= 1.5 * peaks[0.02]
-
-
-# ---------------------------------------------------------------------------------- real data
-
-
-@pytest.mark.needs_shared_data
-@pytest.mark.slow
-def test_brighton_full_map_matches_nodeodm(tmp_path):
-    images = shared("brighton_beach_dji", "images")
-    reference = shared("brighton_beach_dji", "reference_nodeodm", "odm_orthophoto", "odm_orthophoto.tif")
-    report = run_map(images, tmp_path, MapConfig(mode=Mode.FULL, resolution=0.1))
-    sfm = report["stages"]["sfm"]
-    assert report["photos_used"] == sfm["registered"] == 18
-    assert report["reprojection_rms_px"] <= 0.8
-    offsets = measure_offsets(tmp_path / "orthophoto.tif", reference, res=0.5, block=32)
-    print(f"Brighton full vs NodeODM: {offsets.to_dict()}; sfm {sfm}")
-    assert np.hypot(*offsets.median_m) <= 0.5
-    assert len(offsets.shifts) >= 12
-
-
-@pytest.mark.needs_shared_data
-@pytest.mark.slow
-def test_seneca_fixed_wing_without_attitude(tmp_path):
-    report = run_map(shared("seneca_fixedwing_nir", "images"), tmp_path, MapConfig(mode=Mode.FULL, resolution=0.25))
-    print(f"Seneca: {report['stages']['sfm']}")
-    assert report["stages"]["sfm"]["registered"] >= 30
-    with rasterio.open(tmp_path / "orthophoto.tif") as src:
-        assert src.crs.to_epsg() == 32617
-        assert np.count_nonzero(src.read(4, out_shape=(src.height // 8, src.width // 8))) > 0.5 * src.height * src.width / 64
