@@ -24,7 +24,6 @@ import logging
 import signal
 import threading
 import time
-import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -34,18 +33,17 @@ import cv2
 import morecantile
 import numba
 import numpy as np
-import rasterio
-import rasterio.errors
 from pyproj import CRS, Transformer
 from rasterio.warp import transform_bounds
 
 from aeromap.align import SlidingWindow
-from aeromap.errors import GeoError, IncompletePhotoError, InputError, PhotoError
+from aeromap.errors import IncompletePhotoError, InputError, PhotoError
 from aeromap.files import atomic_path
 from aeromap.frame import Frame, PhotoCache, footprint, gsd, project_pixels, reduction_for
 from aeromap.geodesy import crs_name, site_crs
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
 from aeromap.poses import frames_from_tags, takeoff_height
+from aeromap.rasters import check_raster
 from aeromap.terrain import Terrain
 from aeromap.web.tiles import TILE, WEB_MERCATOR, parent_from_children, tile_res, tiles_to_cog, zoom_for
 from aeromap.web.tilestore import LAYER, TileStore, blend, tile_affine
@@ -78,18 +76,8 @@ class LiveConfig:
 
     def check(self) -> None:
         """Fail before any photo if the DEM is missing or an option is out of range."""
-        if self.dem is not None:
-            if not Path(self.dem).is_file():
-                raise InputError(f"{self.dem}: DEM file not found")
-            try:                                  # else each photo would be refused, one by one
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
-                    with rasterio.open(self.dem) as src:
-                        crs = src.crs
-            except rasterio.errors.RasterioIOError as exc:
-                raise InputError(f"{self.dem}: cannot read the DEM ({exc})") from exc
-            if crs is None:
-                raise GeoError(f"{self.dem}: the DEM has no CRS")
+        if self.dem is not None:           # else each photo would be refused, one by one
+            check_raster(self.dem, "DEM")
         if self.zoom is not None and not 0 <= self.zoom <= MAX_ZOOM:
             raise InputError(f"--zoom {self.zoom}: should be a web-map zoom from 0 to {MAX_ZOOM}")
 

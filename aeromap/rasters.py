@@ -5,23 +5,44 @@ All writes go to a temporary name first and are renamed when complete (atomic ar
 
 from __future__ import annotations
 
+import os
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rasterio
+import rasterio.errors
 from rasterio.crs import CRS
 from rasterio.shutil import copy as rio_copy
 from rasterio.transform import Affine
 from rasterio.windows import Window
 
+from aeromap.errors import GeoError, InputError
 from aeromap.files import atomic_path, temporary_path
 
 NODATA_HEIGHT = -9999.0
 
 #: GDAL's block cache while writing mosaics, MB (its default, 5 % of RAM, grows with the mosaic).
 GDAL_CACHE_MB = 256
+
+
+def check_raster(path: str | os.PathLike, label: str) -> None:
+    """Fail before any work if ``path`` is missing, not a raster GDAL reads, or has no CRS;
+    ``label`` names it in the message ("DEM", "orthophoto", …)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {label} file not found")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)   # said below
+            with rasterio.open(path) as src:
+                crs = src.crs
+    except rasterio.errors.RasterioIOError as exc:
+        raise InputError(f"{path}: cannot read the {label} ({exc})") from exc
+    if crs is None:
+        raise GeoError(f"{path}: the {label} has no CRS, so it cannot be placed on the map")
 
 
 @dataclass(frozen=True)

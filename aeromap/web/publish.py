@@ -8,18 +8,16 @@ with overviews) so that every layer is tiled the same way (:func:`aeromap.web.ti
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import rasterio
 import rasterio.errors
-from rasterio.errors import NotGeoreferencedWarning
 from rasterio.windows import Window
 
 from aeromap.errors import InputError
-from aeromap.rasters import CogWriter, Grid
+from aeromap.rasters import CogWriter, Grid, check_raster
 from aeromap.web.tiles import EQUATOR, render_layer, tileset_of, write_pmtiles
 from aeromap.web.viewer import Layer, write_viewer
 
@@ -85,22 +83,6 @@ def write_change_overlay(change, path, block: int = 1024) -> Path:
     return Path(path)
 
 
-def _check_raster(path: Path, label: str) -> None:
-    """Fail before any tile is written if ``path`` is missing, not a raster GDAL can read, or
-    not georeferenced."""
-    if not path.is_file():
-        raise InputError(f"{path}: {label} file not found")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)      # said below, in one line
-            with rasterio.open(path) as src:
-                crs = src.crs
-    except rasterio.errors.RasterioIOError as exc:
-        raise InputError(f"{path}: cannot read the {label} ({exc})") from exc
-    if crs is None:
-        raise InputError(f"{path}: the {label} has no CRS, so it cannot be placed on a web map")
-
-
 def publish(ortho, out, *, dem=None, change=None, ext: str = "png", pmtiles: bool = False,
             workers: int | None = None, progress: Progress | None = None) -> dict:
     """Tile the orthophoto (and a hillshade of ``dem``, the ``change`` overlay) into
@@ -108,7 +90,7 @@ def publish(ortho, out, *, dem=None, change=None, ext: str = "png", pmtiles: boo
     out = Path(out)
     for label, path in (("orthophoto", ortho), ("DEM", dem), ("change map", change)):
         if path is not None:
-            _check_raster(Path(path), label)
+            check_raster(path, label)
     sources = [("ortho", "Orthophoto", Path(ortho), False)]
     if dem is not None:
         sources.append(("hillshade", "Hillshade", write_hillshade(dem, out / "sources" / "hillshade.tif"), False))
