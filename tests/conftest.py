@@ -61,6 +61,17 @@ def map_in_process(images: Path, out: Path, resolution: float, *options: str) ->
     return json.loads((out / "report.json").read_text())["stages"]
 
 
+#: The modules that take longest, started first, so that a parallel run (a module per worker)
+#: does not end with one worker waiting for the other.
+LONGEST_FIRST = ("test_full.py", "test_true_ortho.py", "test_full_real.py", "test_digit_sequence.py",
+                 "test_pipeline.py", "test_dsm.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))     # stable: in-module order kept
+
+
 #: Lines measured by tests for the report at the end of the run (see :func:`measured`).
 _MEASURED: list[str] = []
 
