@@ -28,7 +28,7 @@ from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError
 from aeromap.execute import Executor, SerialExecutor, make_executor
 from aeromap.files import atomic_path
-from aeromap.frame import Frame, footprint, median_gsd, seen_bounds
+from aeromap.frame import Frame, footprint, median_gsd, seen_frames
 from aeromap.geodesy import crs_name, site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
 from aeromap.ortho import orthomosaic
@@ -299,7 +299,7 @@ def fitted_terrain(frames: list[Frame], points: np.ndarray, crs: CRS) -> tuple[T
 
 def output_grid(frames: list[Frame], terrain: Terrain, resolution: float | None) -> tuple[Grid, float]:
     """The mosaic's grid (the terrain the photos see) and the photos' median GSD (m)."""
-    boxes = np.array([b for f in frames if (b := seen_bounds(f, terrain)) is not None]).reshape(-1, 4)
+    boxes = np.array(seen_frames(frames, terrain)[1]).reshape(-1, 4)
     if not len(boxes):
         raise InputError("the terrain does not cover the photos (check the DEM's extent and CRS)")
     bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
