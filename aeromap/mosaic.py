@@ -343,16 +343,40 @@ def _rgb(patch: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(patch)
 
 
-def _accumulate(num: list[np.ndarray], den: list[np.ndarray], stack: np.ndarray, levels: int) -> None:
+def _accumulate(num: list[np.ndarray], den: list[np.ndarray], stack: np.ndarray, levels: int,
+                box: tuple[slice, slice]) -> None:
     """Add one photo's weighted Laplacian pyramid to ``num`` and its weight pyramid to ``den``.
 
-    ``stack`` (rows, cols, 4) float32: the completed patch and the photo's label mask.
+    ``stack`` (rows, cols, 4) float32: the completed patch and the photo's label mask over
+    ``box`` of the window (see :func:`blend_box`), whose pyramid levels nest in the window's.
     """
     pyr = _pyramid(stack, levels)
     for level in range(levels + 1):
         top = level == levels
         up = pyr[level] if top else _up(pyr[level + 1], pyr[level])
-        _add_band(num[level], den[level], pyr[level], up, top)
+        at = tuple(slice(b.start >> level, (b.start >> level) + n) for b, n in zip(box, pyr[level].shape[:2]))
+        _add_band(num[level][at], den[level][at], pyr[level], up, top)
+
+
+def blend_box(mask: np.ndarray, levels: int) -> tuple[slice, slice]:
+    """Where a photo labelled ``mask`` (rows, cols) of a window enters the blend: the box around
+    ``mask`` grown by :func:`pad_for` ``(levels)``, its start on the ``2**levels`` lattice and
+    its end on it too or at the window's edge, so that its pyramid levels nest in the window's.
+
+    A level-``L`` weight pyramid reaches ``2 (2^L − 1)`` pixels past the mask, and the bands
+    there read the patch ``2 (2^L − 1) + 2^L`` pixels farther: within ``4 · 2^L``. Beyond the box
+    the photo adds nothing, so blending over its box alone gives the same result as over the
+    whole window, for a fraction of the pixels.
+    """
+    step, grow = 2**levels, pad_for(levels)
+    box = []
+    for axis in (1, 0):
+        hit = np.flatnonzero(mask.any(axis=axis))
+        size = mask.shape[1 - axis]
+        start = max(0, (hit[0] - grow) // step * step)
+        stop = -(-(hit[-1] + 1 + grow) // step) * step
+        box.append(slice(start, size if stop >= size else stop))
+    return box[0], box[1]
 
 
 def _collapse(num: list[np.ndarray], den: list[np.ndarray]) -> np.ndarray:
@@ -365,25 +389,31 @@ def _collapse(num: list[np.ndarray], den: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _hard_mosaic(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], labels: np.ndarray):
-    """The hard-seam mosaic ``H`` (rows, cols, 3) float32 and the labelled photos' (patch, valid, mask)."""
+def _hard_mosaic(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], labels: np.ndarray,
+                 boxes: Sequence[tuple[slice, slice]]):
+    """The hard-seam mosaic ``H`` (rows, cols, 3) float32 and the labelled photos' (patch, valid,
+    mask, box)."""
     hard = np.zeros(labels.shape + (3,), np.float32)
     taken = labels >= 0
     work = []
-    for k, patch in enumerate(patches):
+    for k, (patch, box) in enumerate(zip(patches, boxes)):
         mask = labels == k
         known = np.ascontiguousarray(valid[k], bool)
-        if (mask & ~known).any():
+        if known.shape != labels[box].shape or patch.shape[:2] != known.shape:
+            raise ValueError(f"blend_window: photo {k}'s patch {patch.shape} and valid mask {known.shape} "
+                             f"do not fill its box {labels[box].shape}")
+        if mask.sum() != mask[box].sum() or (mask[box] & ~known).any():
             raise ValueError(f"blend_window: photo {k} is labelled where it is not valid")
         patch = _rgb(patch)
-        _paste(hard, taken, patch, known, mask)
+        _paste(hard[box], taken[box], patch, known, mask[box])
         if mask.any():
-            work.append((patch, known, mask))
+            work.append((patch, known, np.ascontiguousarray(mask[box]), box))
     return hard, work
 
 
 def blend_window(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], labels: np.ndarray,
-                 levels: int = DEFAULT_LEVELS) -> tuple[np.ndarray, np.ndarray]:
+                 levels: int = DEFAULT_LEVELS, boxes: Sequence[tuple[slice, slice]] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Multiband-blend ortho patches along the seams of ``labels``: (rgb, alpha).
 
     ``patches[k]``: (rows, cols, 3) uint8 or float32 (grey levels, gain-corrected);
@@ -405,6 +435,10 @@ def blend_window(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], lab
     gaps and seams notwithstanding. A brightness step is spread over ≈ ``3 · 2^levels`` pixels
     (1 to 19 of a 20 step: 87 px at 5 levels).
 
+    ``boxes[k]`` (row and column slices of the window, default: all of it) is the part of the
+    window that ``patches[k]`` and ``valid[k]`` cover; it must hold :func:`blend_box` of
+    ``labels == k``, and then the result is the same as with whole-window patches.
+
     Returns rgb (rows, cols, 3) uint8 (0 where ``labels < 0``) and alpha (rows, cols) uint8
     (255 where ``labels >= 0``). Windows agree with each other to ±1 on pixels
     :func:`pad_for` ``(levels)`` inside their border if their origins are multiples of
@@ -417,9 +451,14 @@ def blend_window(patches: Sequence[np.ndarray], valid: Sequence[np.ndarray], lab
         shapes.append(((shapes[-1][0] + 1) // 2, (shapes[-1][1] + 1) // 2))
     num = [np.zeros(s + (3,), np.float32) for s in shapes]
     den = [np.zeros(s, np.float32) for s in shapes]
-    hard, work = _hard_mosaic(patches, valid, labels)
-    for patch, known, mask in work:
-        _accumulate(num, den, _completed_stack(patch, known, hard, mask), levels)
+    whole = (slice(0, labels.shape[0]), slice(0, labels.shape[1]))
+    step = 2**levels
+    for box in boxes or ():
+        if any(b.start % step or (b.stop % step and b.stop != n) for b, n in zip(box, labels.shape)):
+            raise ValueError(f"blend_window: box {box} is not on the {step}-pixel lattice of {levels} levels")
+    hard, work = _hard_mosaic(patches, valid, labels, boxes or [whole] * len(patches))
+    for patch, known, mask, box in work:
+        _accumulate(num, den, _completed_stack(patch, known, hard[box], mask), levels, box)
     return _to_rgba(_collapse(num, den), labels)
 
 
@@ -658,35 +697,57 @@ def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Ter
                                      window.width + 2 * pad, window.height + 2 * pad))
     inner = (slice(pad, pad + window.height), slice(pad, pad + window.width))
     labels, winners, counts = _coarse_seams(scene, padded, inner, terrain, cache, config.edge_clip)
-    patches, costs = [], []
-    for k in winners:
-        part = padded.slices(scene.boxes[k])
-        cam = scene.frames[k].camera.scaled(1 / cache.reduction)
-        map_x, map_y, score = project_grid(scene.frames[k], padded.part(*part), terrain, cam)
-        _hide(scene, k, padded.part(*part), terrain, score)
-        cost = np.full(padded.shape, np.inf, np.float32)
-        cost[part] = score
-        costs.append(cost)
-        patches.append(_sample(scene, k, part, map_x, map_y, padded.shape, cache))
     if not winners:
         return None, counts
-    _settle(labels, costs)
+    boxes = [blend_box(labels == i, config.levels) for i in range(len(winners))]
+    costs, patches = [], []
+    for k, box in zip(winners, boxes):
+        cost, patch = _project_box(scene, k, padded, box, terrain, cache)
+        costs.append(cost)
+        patches.append(patch)
+    _settle(labels, costs, boxes)
     if not (labels[inner] >= 0).any():
         return None, counts
-    rgb, alpha = blend_window(patches, [np.isfinite(c) for c in costs], labels, config.levels)
+    rgb, alpha = blend_window(patches, [np.isfinite(c) for c in costs], labels, config.levels, boxes)
     return np.concatenate([np.moveaxis(rgb[inner], 2, 0), alpha[inner][None]]), counts
 
 
-def _settle(labels: np.ndarray, costs: list[np.ndarray]) -> None:
+def _project_box(scene: _Scene, k: int, padded: Grid, box: tuple[slice, slice], terrain: Terrain,
+                 cache: PhotoCache) -> tuple[np.ndarray, np.ndarray | None]:
+    """Photo ``k`` projected over ``box`` of the ``padded`` window at full resolution: its cost
+    (rows, cols) of the box (+inf where it does not see the surface) and its gain-corrected
+    patch (rows, cols, 3) uint8 (None if it cannot be decoded)."""
+    region = padded.part(*box)
+    shape = region.shape
+    cost = np.full(shape, np.inf, np.float32)
+    part = region.slices(scene.boxes[k])
+    if part is None:
+        return cost, np.zeros(shape + (3,), np.uint8)
+    cam = scene.frames[k].camera.scaled(1 / cache.reduction)
+    map_x, map_y, score = project_grid(scene.frames[k], region.part(*part), terrain, cam)
+    _hide(scene, k, region.part(*part), terrain, score)
+    cost[part] = score
+    return cost, _sample(scene, k, part, map_x, map_y, shape, cache)
+
+
+def _settle(labels: np.ndarray, costs: list[np.ndarray], boxes: list[tuple[slice, slice]]) -> None:
     """Give the pixels of ``labels`` (rows, cols) whose photo does not see them at full resolution
     (coarse seam cells across a photo's edge or blind spot) to the photo nearest nadir that does
-    (``costs[k]`` (rows, cols), +inf where photo ``k`` does not see), or to none (-1); in place."""
-    stack = np.stack(costs)
-    r, c = np.nonzero(labels >= 0)
-    wrong = ~np.isfinite(stack[labels[r, c], r, c])
-    r, c = r[wrong], c[wrong]
-    best = np.argmin(stack[:, r, c], axis=0)
-    labels[r, c] = np.where(np.isfinite(stack[best, r, c]), best, -1)
+    (``costs[k]`` over ``boxes[k]`` of ``labels``, +inf where photo ``k`` does not see), or to
+    none (-1); in place."""
+    for k, (cost, box) in enumerate(zip(costs, boxes)):
+        r, c = np.nonzero((labels[box] == k) & ~np.isfinite(cost))
+        if not len(r):
+            continue
+        r, c = r + box[0].start, c + box[1].start
+        best, label = np.full(len(r), np.inf, np.float32), np.full(len(r), -1, np.int16)
+        for j, (other, (rows, cols)) in enumerate(zip(costs, boxes)):
+            inside = (r >= rows.start) & (r < rows.stop) & (c >= cols.start) & (c < cols.stop)
+            value = np.full(len(r), np.inf, np.float32)
+            value[inside] = other[r[inside] - rows.start, c[inside] - cols.start]
+            better = value < best
+            best[better], label[better] = value[better], j
+        labels[r, c] = label
 
 
 #: Seamlines are placed on a grid this many times coarser than the mosaic's.

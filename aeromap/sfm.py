@@ -50,8 +50,9 @@ Progress = Callable[[int, int], None]
 class SfmConfig:
     """Options of the tie-point and adjustment stages."""
 
-    feature_width: int = 1500       # features are found on the photos halved until this wide or less
-    max_features: int = 8000        # per photo, the largest-scale ones (fine texture is noisier)
+    feature_width: int = 1500       # SIFT's finest octave is at least this wide (see feature_reduction)
+    features_per_mpx: float = 5000  # features kept per megapixel decoded, the largest-scale ones
+    max_features: int = 8000        # and at most this many per photo (fine texture is noisier)
     contrast: float = 0.01          # SIFT contrast threshold (OpenCV's default 0.04 misses sand, crops)
     neighbours: int = 10            # pair each photo with at most this many GPS neighbours
     gps_sigma_h: float = 2.0        # GPS accuracy, horizontal, metres (1 sigma)
@@ -101,19 +102,33 @@ class Reconstruction:
 
 
 def feature_reduction(width: int, feature_width: int) -> int:
-    """The decode reduction (1, 2 or 4) that brings a photo ``width`` px wide closest to, but
-    not below, ``feature_width``."""
+    """The decode reduction (1, 2, 4 or 8) of a photo ``width`` px wide whose doubled width is
+    closest to, but not below, ``feature_width``.
+
+    SIFT's first octave is the decoded image doubled. Decoding at half the width wanted gives the
+    same largest-scale features as decoding at that width and dropping the finest octave (the
+    photo's detail at that scale is below the first octave's blur), for a quarter of the work.
+    """
     reduction = 1
-    while reduction < 4 and width / (2 * reduction) >= feature_width:
+    while reduction < 8 and width / reduction >= feature_width:   # 2 × (width / (2 × reduction))
         reduction *= 2
     return reduction
+
+
+def feature_count(width: int, height: int, reduction: int, config: SfmConfig) -> int:
+    """How many features to keep of a ``width`` × ``height`` photo decoded at 1/``reduction``:
+    in proportion to the decoded area, so that small photos do not load the adjustment with
+    points the matching cannot separate, up to ``config.max_features``."""
+    decoded_mpx = (width // reduction) * (height // reduction) / 1e6
+    return min(config.max_features, max(1, round(config.features_per_mpx * decoded_mpx)))
 
 
 def extract_features(path: Path, reduction: int = 2, max_features: int = 8000,
                      contrast: float = 0.01) -> Features:
     """SIFT features of the photo at ``path``, decoded at 1/``reduction`` (a top-level function,
     so that it runs in worker processes); none if it cannot be decoded."""
-    flags = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4}
+    flags = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+             8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
     gray = cv2.imread(str(path), flags[reduction] | cv2.IMREAD_IGNORE_ORIENTATION)
     if gray is None:                       # reported as matching no other photo, not fatal
         log.warning("%s: cannot decode the image, no features", path)
@@ -272,8 +287,9 @@ def _extract(db: Database, frames: list[Frame], ids: dict[str, int], config: Sfm
              progress: Progress) -> None:
     """Features of every photo not yet in the database, written as each one arrives."""
     todo = [f for f in frames if not db.db.exists_keypoints(ids[f.name])]
-    args = [(f.path, feature_reduction(f.camera.width, config.feature_width), config.max_features,
-             config.contrast) for f in todo]
+    reductions = [feature_reduction(f.camera.width, config.feature_width) for f in todo]
+    args = [(f.path, r, feature_count(f.camera.width, f.camera.height, r, config), config.contrast)
+            for f, r in zip(todo, reductions)]
     done = len(frames) - len(todo)
     for frame, features in zip(todo, (executor or SerialExecutor()).map(_extract_task, args)):
         db.add_features(ids[frame.name], features)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from aeromap.mosaic import (
+    blend_box,
     blend_window,
     edge_distance,
     label_pad,
@@ -342,6 +343,36 @@ def test_windows_that_compute_their_own_labels_blend_like_the_whole(tiling):
         return blend_window(crop(patches, c0, c1), crop(valid, c0, c1), labels, 5)[0]
 
     assert halves_differ(whole, blend_half, pad) <= 1
+
+
+def test_each_photo_blended_over_its_own_box_blends_like_the_whole(tiling):
+    patches, valid, _, labels, whole = tiling
+    boxes = [blend_box(labels == k, 5) for k in range(len(patches))]
+    areas = [(b[0].stop - b[0].start) * (b[1].stop - b[1].start) for b in boxes]
+    assert sum(areas) < 0.75 * len(patches) * labels.size          # the point of it
+    for k, (rows, cols) in enumerate(boxes):
+        assert rows.start % 32 == 0 and cols.start % 32 == 0
+        assert (labels[rows, cols] == k).sum() == (labels == k).sum()
+    rgb, _ = blend_window([p[b] for p, b in zip(patches, boxes)], [v[b] for v, b in zip(valid, boxes)],
+                          labels, 5, boxes)
+    assert np.abs(rgb.astype(int) - whole).max() <= 1
+    with pytest.raises(ValueError, match="lattice"):
+        shifted = [(slice(r.start + 1, r.stop), c) for r, c in boxes]
+        blend_window([p[b] for p, b in zip(patches, shifted)], [v[b] for v, b in zip(valid, shifted)],
+                     labels, 5, shifted)
+
+
+def test_a_box_too_tight_for_the_pyramid_changes_the_blend(tiling):
+    patches, valid, _, labels, whole = tiling
+
+    def tighter(axis: slice, size: int) -> slice:      # 32 px of margin left instead of 128
+        return slice(axis.start + 96 if axis.start else 0, axis.stop - 96 if axis.stop < size else size)
+
+    tight = [(tighter(r, labels.shape[0]), tighter(c, labels.shape[1]))
+             for r, c in (blend_box(labels == k, 5) for k in range(len(patches)))]
+    rgb, _ = blend_window([p[b] for p, b in zip(patches, tight)], [v[b] for v, b in zip(valid, tight)],
+                          labels, 5, tight)
+    assert np.abs(rgb.astype(int) - whole).max() > 1
 
 
 def test_padding_rule():

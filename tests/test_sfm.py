@@ -61,8 +61,8 @@ def _pose_from_matrix(R_cw: np.ndarray, t: np.ndarray) -> Pose:
     return _pose(Image(), np.full(3, 1000.0))
 
 
-@pytest.mark.parametrize("width, reduction", [(4000, 2), (3600, 2), (1600, 1), (800, 1), (8000, 4)])
-def test_feature_reduction_keeps_at_least_the_feature_width(width, reduction):
+@pytest.mark.parametrize("width, reduction", [(4000, 4), (3600, 4), (1600, 2), (1400, 1), (800, 1), (8000, 8)])
+def test_feature_reduction_keeps_sifts_first_octave_at_least_the_feature_width(width, reduction):
     assert feature_reduction(width, 1500) == reduction
 
 
