@@ -217,38 +217,58 @@ def seen_frames(frames: list[Frame], terrain: Terrain) -> tuple[list[Frame], lis
 
 
 class PhotoCache:
-    """Decoded photos (RGB uint8, possibly reduced by 2/4/8), least recently used first out.
+    """Decoded photos (RGB uint8, possibly reduced by 2/4/8) by file, least recently used first out.
 
-    ``budget_mb`` bounds the memory they take whatever the number of photos.
+    ``budget_mb`` bounds the memory they take whatever the number of photos. ``failed`` names the
+    photos that could not be decoded, with the reason.
     """
 
     def __init__(self, reduction: int = 1, budget_mb: float = 1500.0):
         self.reduction = reduction
         self.budget = budget_mb * 1e6
-        self._items: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._items: OrderedDict[Path, np.ndarray] = OrderedDict()
+        self._bad: set[Path] = set()
         self.failed: dict[str, str] = {}
+
+    def __contains__(self, frame: Frame) -> bool:
+        return Path(frame.path) in self._items or Path(frame.path) in self._bad
 
     def get(self, frame: Frame) -> np.ndarray | None:
         """The photo's pixels, or None (and an entry in ``failed``) if it cannot be decoded."""
-        if frame.name in self._items:
-            self._items.move_to_end(frame.name)
-            return self._items[frame.name]
-        if frame.name in self.failed:
+        key = Path(frame.path)
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        if key in self._bad:
             return None
-        flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                 8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduction]
-        image = cv2.imread(str(frame.path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
-        expected = frame.camera.scaled(1 / self.reduction)
-        if image is None or abs(image.shape[1] - expected.width) > 1:
-            self.failed[frame.name] = "cannot decode the image" if image is None else (
-                f"decoded size {image.shape[1]}x{image.shape[0]} differs from its tags")
-            log.warning("%s: %s", frame.name, self.failed[frame.name])
+        return self.put(frame, *decode_photo(frame, self.reduction))
+
+    def put(self, frame: Frame, image: np.ndarray | None, reason: str | None = None) -> np.ndarray | None:
+        """Keep a photo decoded elsewhere (:func:`decode_photo`), or why it could not be; returns it."""
+        key = Path(frame.path)
+        if image is None:
+            self._bad.add(key)
+            self.failed[frame.name] = reason
+            log.warning("%s: %s", frame.name, reason)
             return None
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-        self._items[frame.name] = image
+        self._items[key] = image
         while sum(i.nbytes for i in self._items.values()) > self.budget and len(self._items) > 1:
             self._items.popitem(last=False)
         return image
+
+
+def decode_photo(frame: Frame, reduction: int) -> tuple[np.ndarray | None, str | None]:
+    """The photo's pixels decoded at 1/``reduction`` (1, 2, 4 or 8), (rows, cols, 3) RGB uint8;
+    or None and the reason."""
+    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+             8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
+    image = cv2.imread(str(frame.path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None:
+        return None, "cannot decode the image"
+    expected = frame.camera.scaled(1 / reduction)
+    if abs(image.shape[1] - expected.width) > 1:
+        return None, f"decoded size {image.shape[1]}x{image.shape[0]} differs from its tags"
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), None
 
 
 def gsd(frame: Frame, terrain: Terrain) -> float:

@@ -45,10 +45,11 @@ from skimage import measure
 
 from aeromap.execute import SerialExecutor
 from aeromap.files import atomic_path
-from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_frames
+from aeromap.frame import Frame, PhotoCache, decode_photo, project_grid, reduction_for, seen_frames
 from aeromap.geodesy import geometry_to_lonlat
 from aeromap.ortho import mosaic_report, write_windows
 from aeromap.rasters import Grid
+from aeromap.steps import StepTimes
 from aeromap.terrain import Terrain
 from aeromap.visibility import HeightPyramid, hidden
 
@@ -512,8 +513,10 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, g
     """
     seen, boxes, unseen = seen_frames(frames, terrain)
     scene = _Scene(seen, boxes, np.ones((len(seen), 3)), HeightPyramid.of(terrain.heights) if occlusion else None)
-    scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g)
     executor = executor or SerialExecutor()
+    steps = StepTimes()
+    with steps("gains"):
+        scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g, executor)
     job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / executor.workers,
                window_pad(config.edge_clip, config.levels), config)
     windows = list(grid.windows(config.block))
@@ -523,15 +526,17 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, g
     blind = _BlindSpots(grid, len(scene.frames)) if occlusion else None
 
     def mosaics():
-        for window, (rgba, bad, counts) in zip(windows, results):
+        for window, (rgba, bad, counts, seconds) in zip(windows, results):
             failed.update(bad)
+            steps.add(seconds)
             if blind is not None:
                 blind.add(window, *counts)
             yield rgba
 
-    filled = write_windows(path, grid, windows, mosaics())
+    filled = write_windows(path, grid, windows, mosaics(), steps)
     report = {**mosaic_report(grid, len(windows), filled, job.reduction, failed, unseen), "pad_px": job.pad,
-              "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)}}
+              "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
+              "steps_s": steps.report()}
     if blind is not None:
         report["occlusion"] = blind.report([f.name for f in scene.frames])
         if unseen_path is not None:
@@ -597,17 +602,20 @@ class _Job:
 _CACHES: dict[tuple[int, float], PhotoCache] = {}
 
 
-def _blend_task(task: tuple[_Job, Window]) -> tuple[np.ndarray | None, dict[str, str], tuple]:
+def _blend_task(task: tuple[_Job, Window]) -> tuple[np.ndarray | None, dict[str, str], tuple, dict]:
     """One window of the mosaic, in whichever process runs it: RGBA or None, the photos that
-    could not be decoded and the window's blind-spot counts (see :class:`_BlindSpots`)."""
+    could not be decoded, the window's blind-spot counts (see :class:`_BlindSpots`) and its
+    seconds by step."""
     job, window = task
     cache = _CACHES.setdefault((job.reduction, job.cache_mb), PhotoCache(job.reduction, job.cache_mb))
-    rgba, counts = _blend_one(job.scene, job.grid, window, job.pad, job.terrain, cache, job.config)
-    return rgba, dict(cache.failed), counts
+    steps = StepTimes()
+    rgba, counts = _blend_one(job.scene, job.grid, window, job.pad, job.terrain, cache, job.config, steps)
+    return rgba, dict(cache.failed), counts, steps.seconds
 
 
-def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g: float) -> np.ndarray:
-    """Per-photo RGB gains (n, 3) from the photos' overlaps on a coarse copy of ``grid``."""
+def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g: float, executor=None) -> np.ndarray:
+    """Per-photo RGB gains (n, 3) from the photos' overlaps on a coarse copy of ``grid``; the
+    photos each window needs are decoded on ``executor`` (default: in this process)."""
     n = len(scene.frames)
     rows, cols = grid.shape
     res = grid.res * max(1.0, np.sqrt(rows * cols / GAIN_GRID_PIXELS))
@@ -615,9 +623,17 @@ def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g
     cache = PhotoCache(reduction_for(res, gsd), budget_mb=300)
     sums, counts = np.zeros((n, n, 3)), np.zeros((n, n))
     for window in coarse.windows(512):
-        patches, valid, index = _patches(scene, coarse.window_grid(window), terrain, cache)
-        overlap_stats(patches, valid, index, sums, counts)
+        sub = coarse.window_grid(window)
+        needed = [f for f, box in zip(scene.frames, scene.boxes) if sub.slices(box) is not None and f not in cache]
+        tasks = [(frame, cache.reduction) for frame in needed]
+        for frame, decoded in zip(needed, (executor or SerialExecutor()).map(_decode_task, tasks)):
+            cache.put(frame, *decoded)
+        overlap_stats(*_patches(scene, sub, terrain, cache), sums, counts)
     return solve_gains(overlap_means(sums, counts), counts, sigma_g=sigma_g)
+
+
+def _decode_task(task: tuple[Frame, int]) -> tuple[np.ndarray | None, str | None]:
+    return decode_photo(*task)
 
 
 def _coverage(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache) -> list[tuple]:
@@ -684,7 +700,7 @@ def _patches(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache
 
 
 def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Terrain, cache: PhotoCache,
-               config: BlendConfig) -> tuple[np.ndarray | None, tuple]:
+               config: BlendConfig, steps: StepTimes) -> tuple[np.ndarray | None, tuple]:
     """One output window: (4, rows, cols) uint8 RGBA, or None where no photo sees it; and its
     blind-spot counts (see :func:`_coarse_seams`).
 
@@ -696,19 +712,26 @@ def _blend_one(scene: _Scene, grid: Grid, window: Window, pad: int, terrain: Ter
     padded = grid.window_grid(Window(window.col_off - pad, window.row_off - pad,
                                      window.width + 2 * pad, window.height + 2 * pad))
     inner = (slice(pad, pad + window.height), slice(pad, pad + window.width))
-    labels, winners, counts = _coarse_seams(scene, padded, inner, terrain, cache, config.edge_clip)
+    with steps("decode"):
+        for frame, box in zip(scene.frames, scene.boxes):
+            if padded.slices(box) is not None:
+                cache.get(frame)
+    with steps("seams"):
+        labels, winners, counts = _coarse_seams(scene, padded, inner, terrain, cache, config.edge_clip)
     if not winners:
         return None, counts
-    boxes = [blend_box(labels == i, config.levels) for i in range(len(winners))]
-    costs, patches = [], []
-    for k, box in zip(winners, boxes):
-        cost, patch = _project_box(scene, k, padded, box, terrain, cache)
-        costs.append(cost)
-        patches.append(patch)
-    _settle(labels, costs, boxes)
+    with steps("projection"):
+        boxes = [blend_box(labels == i, config.levels) for i in range(len(winners))]
+        costs, patches = [], []
+        for k, box in zip(winners, boxes):
+            cost, patch = _project_box(scene, k, padded, box, terrain, cache)
+            costs.append(cost)
+            patches.append(patch)
+        _settle(labels, costs, boxes)
     if not (labels[inner] >= 0).any():
         return None, counts
-    rgb, alpha = blend_window(patches, [np.isfinite(c) for c in costs], labels, config.levels, boxes)
+    with steps("blend"):
+        rgb, alpha = blend_window(patches, [np.isfinite(c) for c in costs], labels, config.levels, boxes)
     return np.concatenate([np.moveaxis(rgb[inner], 2, 0), alpha[inner][None]]), counts
 
 

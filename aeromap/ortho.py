@@ -21,6 +21,7 @@ from aeromap.errors import InputError, PhotoError
 from aeromap.files import atomic_path
 from aeromap.frame import Frame, PhotoCache, project_grid, reduction_for, seen_bounds, seen_frames
 from aeromap.rasters import GDAL_CACHE_MB, CogWriter, Grid, open_rgba
+from aeromap.steps import StepTimes
 from aeromap.terrain import Terrain
 
 
@@ -87,15 +88,19 @@ def orthomosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, gsd:
     return mosaic_report(grid, len(windows), filled, cache.reduction, cache.failed, unseen)
 
 
-def write_windows(path, grid: Grid, windows: list[Window], rgbas: Iterable[np.ndarray | None]) -> int:
+def write_windows(path, grid: Grid, windows: list[Window], rgbas: Iterable[np.ndarray | None],
+                  steps: StepTimes | None = None) -> int:
     """Write each (4, rows, cols) uint8 RGBA of ``rgbas`` (None: nothing there) into its window of
-    an RGBA COG at ``path``; returns how many pixels have data."""
+    an RGBA COG at ``path``; returns how many pixels have data. ``steps`` gets the seconds of
+    publishing the COG (``cog``: compression and overviews, after the last window)."""
     filled = 0
     with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), CogWriter(path, grid) as writer:
         for window, rgba in zip(windows, rgbas):
             if rgba is not None:
                 filled += int(np.count_nonzero(rgba[3]))
                 writer.write(window, rgba)
+    if steps is not None:
+        steps.add({"cog": writer.publish_seconds})
     return filled
 
 

@@ -6,6 +6,7 @@ All writes go to a temporary name first and are renamed when complete (atomic ar
 from __future__ import annotations
 
 import os
+import time
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -153,6 +154,7 @@ class CogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temporary_path(self.path.with_name(self.path.stem + "_blocks.tif"))
         self._dst = open_rgba(self._tmp, grid, bands=bands)
+        self.publish_seconds = 0.0
 
     def write(self, window: Window, rgba: np.ndarray) -> None:
         """``rgba``: (bands, rows, cols) uint8 for ``window``."""
@@ -160,16 +162,18 @@ class CogWriter:
 
     def close(self) -> None:
         """Finish the COG (DEFLATE, 512 px blocks, overviews) and remove the block file."""
+        start = time.perf_counter()
         self._dst.close()
         try:
             with atomic_path(self.path) as tmp:
                 rio_copy(
-                    self._tmp, tmp, driver="COG", COMPRESS="DEFLATE", PREDICTOR="2",
+                    self._tmp, tmp, driver="COG", COMPRESS="DEFLATE", PREDICTOR="2", LEVEL="1",
                     BLOCKSIZE="512", OVERVIEWS="AUTO", RESAMPLING="AVERAGE", BIGTIFF="IF_SAFER",
                     NUM_THREADS="ALL_CPUS",
                 )
         finally:
             self._tmp.unlink(missing_ok=True)
+            self.publish_seconds = time.perf_counter() - start
 
     def __enter__(self) -> CogWriter:
         return self

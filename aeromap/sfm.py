@@ -30,6 +30,7 @@ from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import ReconstructionError
 from aeromap.execute import SerialExecutor
 from aeromap.frame import Frame, footprint
+from aeromap.steps import StepTimes
 
 log = logging.getLogger(__name__)
 
@@ -252,24 +253,30 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
     workdir.mkdir(parents=True, exist_ok=True)
     origin = np.round(np.mean([f.pose.C for f in frames], axis=0))
     tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: _ignore)
+    steps = StepTimes()
     db = Database(workdir / "database.db")
     try:
         ids = _prepare(db, frames, origin, priors)
-        _extract(db, frames, ids, config, executor, tick("features"))
-        pairs = select_pairs(frames, config.neighbours, ground)
-        matched = _match(db, frames, pairs, workdir, tick("matching"))
+        with steps("features"):
+            _extract(db, frames, ids, config, executor, tick("features"))
+        with steps("matching"):
+            pairs = select_pairs(frames, config.neighbours, ground)
+            matched = _match(db, frames, pairs, workdir, tick("matching"))
         gps = db.pose_priors()
     finally:
         db.close()
-    rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"))
-    adjustment = adjust(rec, gps, config)
-    by_name = {f.name: f for f in frames}
-    adjusted = to_frames(rec, by_name, origin)
-    xyz = sparse_points(rec, origin)
-    adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
+    with steps("mapping"):
+        rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"))
+    with steps("adjustment"):
+        adjustment = adjust(rec, gps, config)
+        by_name = {f.name: f for f in frames}
+        adjusted = to_frames(rec, by_name, origin)
+        xyz = sparse_points(rec, origin)
+        adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
     report = {"pairs": len(pairs), "registered": len(adjusted), "points": int(xyz.shape[1]),
               **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": round(turned, 4),
-              "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()})}
+              "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()}),
+              "steps_s": steps.report()}
     return Reconstruction(adjusted, xyz, report)
 
 
