@@ -1,6 +1,12 @@
 #!/usr/bin/env python
 """aeromap full mode against the peers of ANCHORS.md on Brighton, in one run: seconds and peak
-memory per stage, the two headline ratios, and how far each mosaic lies from NodeODM's.
+memory per stage and step, the two headline ratios, and how far each mosaic lies from NodeODM's.
+
+Fairness: the run first waits for a quiet machine (1-minute load average at most ``--max-load``)
+and says whether it got one; then aeromap and the classic route (steps 1 and 2) run alternately,
+``--rounds`` times each (3 by default, aeromap first in odd rounds, the peers first in even ones),
+and the end-to-end ratio is the ratio of the two medians. A peer timed beside other work looks
+slower than it is, so a busy run is flagged in the report.
 
 What runs, each tool in a fresh Python process of its own (its peak memory is its own):
 
@@ -15,7 +21,7 @@ What runs, each tool in a fresh Python process of its own (its peak memory is it
    orthority's OpenCV frame camera (Python API, not ``oty exif``). orthority (its defaults but
    the resolution, the CRS and ``aligned_pixels``) then orthorectifies every photo over the DTM
    that aeromap fitted (``dtm.tif``) at RES, in a process of its own.
-3. **Blending** on the same per-photo orthos: ``aeromap.ortho.ortho_photos`` with aeromap's
+3. **Blending** (with ``--blending``) on the same per-photo orthos: ``aeromap.ortho.ortho_photos`` with aeromap's
    adjusted cameras (``cameras.json``) over its DTM; the orthos are pasted onto one canvas (the
    grid of aeromap's orthophoto) as full-size RGBA TIFF layers; then (a) enblend on the layers,
    (b) OpenCV's ``cv2.detail_MultiBandBlender`` (5 bands) with distance-transform seams (every
@@ -37,7 +43,7 @@ Headline ratios (targets from the issue):
 * end-to-end: aeromap's whole process / (pycolmap process + orthority process) ≤ 0.33;
 * blending: enblend / aeromap's ``ortho`` stage ≥ 2 (and the same against OpenCV's blender).
 
-    python benchmarks/peers.py [--photos N] [--data DIR] [--res M] [--json PATH] [--keep]
+    python benchmarks/peers.py [--rounds 3] [--blending] [--photos N] [--data DIR] [--res M] [--json PATH] [--keep]
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ MB = 1e6
 SAMPLE_S = 0.05
 BANDS = 5                       # OpenCV MultiBandBlender's pyramid levels
 OFFSET_RES, OFFSET_BLOCK = 0.5, 32
+WORKER_STEPS = ("decode", "seams", "projection", "blend")   # the ortho stage's steps run in its workers
 
 
 # ------------------------------------------------------------------------------ measurement
@@ -182,6 +189,7 @@ def child_aeromap(images: str, out: str, res: float) -> dict:
     stages = {name: {"seconds": s["seconds"], "peak_mb": s["peak_mb"]} for name, s in report["stages"].items()}
     sfm = report["stages"].get("sfm", {})
     return {"stages": stages,
+            "steps": {name: report["stages"][name].get("steps_s", {}) for name in ("sfm", "ortho")},
             "summary": {k: report.get(k) for k in ("photos_used", "reprojection_rms_px", "gsd_m",
                                                    "resolution_m", "size_px", "crs")}
             | {"registered": sfm.get("registered"), "points": sfm.get("points"),
@@ -602,6 +610,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--colmap-max-image-size", type=int, default=COLMAP_MAX_IMAGE_SIZE,
                         help="pycolmap SIFT extraction size, px (default 2000, as ANCHORS.md; "
                              "-1 = pycolmap 4.2.1's own default, 3200)")
+    parser.add_argument("--rounds", type=int, default=3, help="aeromap and the peers, alternately (default 3)")
+    parser.add_argument("--max-load", type=float, default=0.5,
+                        help="1-minute load average that counts as a quiet machine (default 0.5)")
+    parser.add_argument("--wait", type=float, default=300, help="seconds to wait for a quiet machine (default 300)")
+    parser.add_argument("--blending", action="store_true",
+                        help="also blend aeromap's per-photo orthos with enblend and OpenCV (≈ 4 min more)")
     parser.add_argument("--json", type=Path, default=None, help="also write everything to this JSON file")
     parser.add_argument("--keep", action="store_true", help="keep the temporary outputs (the path is printed)")
     args = parser.parse_args(argv)
@@ -633,9 +647,10 @@ def measure(args, reference: Path, all_photos: list[Path], n: int, tmp: Path) ->
     for p in all_photos[:n]:                    # every tool then reads the JPEGs from the page cache
         p.read_bytes()
     res = args.res
+    print(f"{DATASET}: {n} of {len(all_photos)} photos, {res} m, {os.cpu_count()} CPUs, {args.rounds} rounds "
+          f"(aeromap and the peers alternately); outputs in {tmp}", flush=True)
+    quiet = wait_for_quiet(args.max_load, args.wait)
     load_before = os.getloadavg()
-    print(f"{DATASET}: {n} of {len(all_photos)} photos, {res} m, {os.cpu_count()} CPUs, "
-          f"load average {load_before[0]:.2f}; outputs in {tmp}", flush=True)
 
     def step(label: str, task: str, **params) -> dict:
         print(f"  {label} ...", end=" ", flush=True)
@@ -643,21 +658,35 @@ def measure(args, reference: Path, all_photos: list[Path], n: int, tmp: Path) ->
         print(f"{r['process']['seconds']:.1f} s" + (f"  FAILED: {r['error']}" if "error" in r else ""), flush=True)
         return r
 
-    aero_dir = tmp / "aeromap"
-    aero = step("aeromap full", "aeromap", images=images, out=aero_dir, res=res)
-    dtm, cams, mosaic = aero_dir / "dtm.tif", aero_dir / "cameras.json", aero_dir / "orthophoto.tif"
-    have_aero = "error" not in aero and dtm.is_file() and cams.is_file() and mosaic.is_file()
-    skipped = {"error": "skipped: aeromap did not finish"}
+    rounds, dtm = [], None
+    for i in range(args.rounds):
+        one: dict = {}
+        for tool in ("aeromap", "peer") if i % 2 == 0 else ("peer", "aeromap"):
+            if tool == "aeromap":
+                out = tmp / f"aeromap{i}"
+                one["aeromap"] = step(f"round {i + 1}: aeromap full", "aeromap", images=images, out=out, res=res)
+                if dtm is None and "error" not in one["aeromap"] and (out / "dtm.tif").is_file():
+                    dtm = out / "dtm.tif"
+                continue
+            (tmp / f"colmap{i}").mkdir()
+            one["pycolmap"] = step(f"round {i + 1}: pycolmap extract + match + map + align", "colmap", images=images,
+                                   work=tmp / f"colmap{i}", max_image_size=args.colmap_max_image_size)
+            one["orthority"] = step(f"round {i + 1}: orthority", "orthority", images=images,
+                                    cameras=one["pycolmap"]["cameras"], dem=dtm, res=res, out=tmp / f"orthority{i}") \
+                if "error" not in one["pycolmap"] and dtm is not None else \
+                {"error": "skipped: needs pycolmap's cameras and aeromap's DTM"}
+        one["load_after"] = os.getloadavg()[0]
+        rounds.append(one)
 
-    (tmp / "colmap").mkdir()
-    colmap = step("pycolmap extract + match + map + align", "colmap", images=images, work=tmp / "colmap",
-                  max_image_size=args.colmap_max_image_size)
-    oty = step("orthority", "orthority", images=images, cameras=colmap["cameras"], dem=dtm, res=res,
-               out=tmp / "orthority") if "error" not in colmap and have_aero else \
-        {"error": "skipped: needs pycolmap's cameras and aeromap's DTM"}
+    aero, colmap, oty = (median_round(rounds, key) for key in ("aeromap", "pycolmap", "orthority"))
+    aero_dir = tmp / "aeromap0"
+    dtm, cams, mosaic = aero_dir / "dtm.tif", aero_dir / "cameras.json", aero_dir / "orthophoto.tif"
+    have_aero = "error" not in rounds[0]["aeromap"] and dtm.is_file() and cams.is_file() and mosaic.is_file()
+    skipped = {"error": "skipped: aeromap did not finish" if not have_aero else "skipped: --blending not given"}
+    oty_dir = next((tmp / f"orthority{i}" for i, r in enumerate(rounds) if "error" not in r["orthority"]), None)
 
     blend = {key: skipped for key in ("orthos", "canvas", "enblend", "opencv", "aeromap")}
-    if have_aero:
+    if have_aero and args.blending:
         blend["orthos"] = step("aeromap per-photo orthos", "aeromap_orthos", images=images, cameras=cams,
                                dtm=dtm, res=res, out=tmp / "orthos")
         blend["canvas"] = step("orthos onto one canvas", "canvas", orthos=tmp / "orthos", canvas=mosaic,
@@ -676,8 +705,8 @@ def measure(args, reference: Path, all_photos: list[Path], n: int, tmp: Path) ->
                                 dtm=dtm, res=res, out=tmp / "aeromap_blend.tif")
 
     oty_mosaic = {"canvas": {"error": "skipped: no orthority orthos"}, "opencv": {"error": "skipped"}}
-    if "error" not in oty:
-        oty_mosaic["canvas"] = step("orthority orthos onto the canvas", "canvas", orthos=tmp / "orthority",
+    if oty_dir is not None and have_aero:
+        oty_mosaic["canvas"] = step("orthority orthos onto the canvas", "canvas", orthos=oty_dir,
                                     canvas=mosaic, out=tmp / "layers_orthority")
         if oty_mosaic["canvas"].get("layers"):
             oty_mosaic["opencv"] = step("OpenCV MultiBandBlender (orthority orthos)", "opencv_blend",
@@ -704,10 +733,29 @@ def measure(args, reference: Path, all_photos: list[Path], n: int, tmp: Path) ->
                                         "aeromap_focal_px": aero.get("summary", {}).get("focal_px")}
 
     return {"dataset": DATASET, "date": time.strftime("%Y-%m-%d %H:%M"), "photos": n, "resolution_m": res,
-            "colmap_max_image_size": args.colmap_max_image_size,
+            "colmap_max_image_size": args.colmap_max_image_size, "rounds": rounds, "quiet": quiet,
             "aeromap": aero, "pycolmap": colmap, "orthority": oty, "blending": blend,
             "orthority_mosaic": oty_mosaic, "quality": quality,
             "load_average": [load_before, os.getloadavg()], "environment": versions()}
+
+
+def wait_for_quiet(max_load: float, wait_s: float) -> bool:
+    """Wait up to ``wait_s`` for the 1-minute load average to fall to ``max_load``; say what it is."""
+    deadline = time.time() + wait_s
+    while (load := os.getloadavg()[0]) > max_load and time.time() < deadline:
+        print(f"  load average {load:.2f} > {max_load}: waiting for a quiet machine ...", flush=True)
+        time.sleep(15)
+    quiet = load <= max_load
+    print(f"  load average {load:.2f}: " + ("quiet" if quiet else
+          "BUSY: something else is running, the peers' times will be inflated and the ratio unfair"), flush=True)
+    return quiet
+
+
+def median_round(rounds: list[dict], key: str) -> dict:
+    """The result of ``key`` in the round where its whole process took the median time (a failed
+    tool's first error if it failed in every round)."""
+    done = sorted((r[key] for r in rounds if "error" not in r[key]), key=lambda x: x["process"]["seconds"])
+    return done[(len(done) - 1) // 2] if done else rounds[0][key]
 
 
 def seconds(r: dict, stage: str | None = None) -> float | None:
@@ -720,14 +768,18 @@ def seconds(r: dict, stage: str | None = None) -> float | None:
 def headline_ratios(r: dict) -> dict:
     """The issue's two ratios and the variants worth having beside them."""
     b, om = r["blending"], r["orthority_mosaic"]
-    aero_wall, ortho_stage = seconds(r["aeromap"]), seconds(r["aeromap"], "ortho")
-    colmap_wall, oty_wall = seconds(r["pycolmap"]), seconds(r["orthority"])
-    peers_wall = colmap_wall + oty_wall if colmap_wall and oty_wall else None
+    ortho_stage = seconds(r["aeromap"], "ortho")
+    aero_walls = [seconds(one["aeromap"]) for one in r["rounds"] if seconds(one["aeromap"])]
+    peer_walls = [seconds(one["pycolmap"]) + seconds(one["orthority"]) for one in r["rounds"]
+                  if seconds(one["pycolmap"]) and seconds(one["orthority"])]
+    aero_wall = float(np.median(aero_walls)) if aero_walls else None
+    peers_wall = float(np.median(peer_walls)) if peer_walls else None
     to_mosaic = (peers_wall + seconds(om["canvas"]) + seconds(om["opencv"])
                  if peers_wall and seconds(om["opencv"]) else None)
     opencv = seconds(b["opencv"], "opencv_blend")
     route = (opencv + seconds(b["orthos"], "orthos") + seconds(b["canvas"], "canvas")) if opencv else None
     return {
+        "aeromap_walls_s": aero_walls, "peers_walls_s": peer_walls,
         "aeromap_wall_s": aero_wall, "peers_wall_s": peers_wall, "peers_to_a_mosaic_wall_s": to_mosaic,
         "end_to_end_aeromap_over_peers": ratio(aero_wall, peers_wall), "end_to_end_target_max": 0.33,
         "end_to_end_aeromap_over_peers_to_a_mosaic": ratio(aero_wall, to_mosaic),
@@ -752,6 +804,9 @@ def print_report(r: dict) -> None:
                              "sfm": "sfm (features, matching, mapping, adjustment)",
                              "terrain": "terrain (DTM fit)", "ortho": "ortho (projection + seams + blending + COG)"})
     rows.append(("whole process (wall, incl. start-up)", aero["process"], aero.get("error", "")))
+    for stage, steps in aero.get("steps", {}).items():
+        rows += [(f"  {stage} · {name}" + (" (summed over workers)" if stage == "ortho" and name in WORKER_STEPS
+                                             else ""), {"seconds": value}, "") for name, value in steps.items()]
     print_table(f"aeromap {env.get('aeromap', '')} full mode, {r['resolution_m']} m (registered "
                 f"{s.get('registered')}, {s.get('points')} points, RMS {s.get('reprojection_rms_px')} px, "
                 f"GSD {fmt(s.get('gsd_m'), '.3f')} m, photos decoded at 1/{s.get('decode_reduction')})", rows)
@@ -773,22 +828,36 @@ def print_report(r: dict) -> None:
                 f"{m.get('registered')}, {m.get('points')} points, mean reprojection "
                 f"{m.get('mean_reprojection_error_px')} px, GPS residual RMS {align.get('gps_residual_rms_m')} m)", rows)
 
-    canvas = b["canvas"].get("stages", {}).get("canvas", {})
-    print_table(f"blending the same {canvas.get('layers', '?')} per-photo orthos "
-                f"({canvas.get('canvas_mpx', '?')} Mpx canvas)", [
-                    one(b["orthos"], "orthos", "per-photo orthos (aeromap.ortho.ortho_photos)"),
-                    one(b["canvas"], "canvas", "onto one canvas (full-size RGBA TIFF layers)"),
-                    one(b["enblend"], "enblend", "enblend (defaults)"),
-                    one(b["opencv"], "opencv_blend", f"OpenCV MultiBandBlender ({BANDS} bands, DT seams)"),
-                    ("aeromap ortho stage (run_map)", aero.get("stages", {}).get("ortho"), ""),
-                    one(b["aeromap"], "blended_mosaic", "aeromap blended_mosaic (standalone)")])
+    if all("error" in b[key] for key in ("orthos", "canvas", "enblend", "opencv", "aeromap")):
+        print(f"\nblending the same per-photo orthos: {b['orthos']['error']}")
+    else:
+        canvas = b["canvas"].get("stages", {}).get("canvas", {})
+        print_table(f"blending the same {canvas.get('layers', '?')} per-photo orthos "
+                    f"({canvas.get('canvas_mpx', '?')} Mpx canvas)", [
+                        one(b["orthos"], "orthos", "per-photo orthos (aeromap.ortho.ortho_photos)"),
+                        one(b["canvas"], "canvas", "onto one canvas (full-size RGBA TIFF layers)"),
+                        one(b["enblend"], "enblend", "enblend (defaults)"),
+                        one(b["opencv"], "opencv_blend", f"OpenCV MultiBandBlender ({BANDS} bands, DT seams)"),
+                        ("aeromap ortho stage (run_map)", aero.get("stages", {}).get("ortho"), ""),
+                        one(b["aeromap"], "blended_mosaic", "aeromap blended_mosaic (standalone)")])
     print_table("pycolmap + orthority to a mosaic (for the offsets)", [
         one(om["canvas"], "canvas", "orthority orthos onto the canvas"),
         one(om["opencv"], "opencv_blend", "OpenCV MultiBandBlender")])
 
+    print("\nrounds (whole processes, wall seconds)")
+    print(f"  {'round':<6} {'first':<8} {'aeromap':>8} {'pycolmap':>9} {'orthority':>10} {'peers':>8} {'load':>6}")
+    for i, one in enumerate(r["rounds"]):
+        colmap_s, oty_s = seconds(one["pycolmap"]), seconds(one["orthority"])
+        print(f"  {i + 1:<6} {'aeromap' if i % 2 == 0 else 'peers':<8} {fmt(seconds(one['aeromap'])):>8} "
+              f"{fmt(colmap_s):>9} {fmt(oty_s):>10} {fmt(colmap_s + oty_s if colmap_s and oty_s else None):>8} "
+              f"{one['load_after']:>6.2f}")
+    if not r["quiet"]:
+        print("  the machine was BUSY when the run began: the ratio is not a fair one")
+
     print("\nheadline ratios")
     print(f"  end-to-end  aeromap {fmt(ratios['aeromap_wall_s'])} s / pycolmap + orthority "
-          f"{fmt(ratios['peers_wall_s'])} s = {fmt(ratios['end_to_end_aeromap_over_peers'], '.3f')}   (target <= 0.33)")
+          f"{fmt(ratios['peers_wall_s'])} s = {fmt(ratios['end_to_end_aeromap_over_peers'], '.3f')}   "
+          f"(medians of {len(ratios['aeromap_walls_s'])} and {len(ratios['peers_walls_s'])}; target <= 0.33)")
     print(f"              against pycolmap + orthority + canvas + OpenCV blend "
           f"({fmt(ratios['peers_to_a_mosaic_wall_s'])} s): "
           f"{fmt(ratios['end_to_end_aeromap_over_peers_to_a_mosaic'], '.3f')}")
@@ -798,10 +867,11 @@ def print_report(r: dict) -> None:
               f"   (target >= 2)")
     else:
         print(f"  blending    enblend: {b['enblend'].get('error', 'did not run')}")
-    print(f"              OpenCV blend {fmt(ratios['opencv_blend_s'])} s / aeromap ortho stage "
-          f"{fmt(ratios['aeromap_ortho_stage_s'])} s = {fmt(ratios['blending_opencv_over_aeromap'], '.2f')}"
-          f"   (blend only; with the per-photo orthos and the canvas, {fmt(ratios['opencv_route_s'])} s: "
-          f"{fmt(ratios['blending_opencv_route_over_aeromap'], '.2f')})")
+    if ratios["opencv_blend_s"]:
+        print(f"              OpenCV blend {fmt(ratios['opencv_blend_s'])} s / aeromap ortho stage "
+              f"{fmt(ratios['aeromap_ortho_stage_s'])} s = {fmt(ratios['blending_opencv_over_aeromap'], '.2f')}"
+              f"   (blend only; with the per-photo orthos and the canvas, {fmt(ratios['opencv_route_s'])} s: "
+              f"{fmt(ratios['blending_opencv_route_over_aeromap'], '.2f')})")
 
     print(f"\noffsets from NodeODM's orthophoto ({OFFSET_RES} m, {OFFSET_BLOCK} px blocks)")
     for label, q in r["quality"].items():
