@@ -338,10 +338,12 @@ def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress) -> pyc
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
         options.extract_colors = False
+        options.num_threads = 1                       # threads draw from their own PRNGs: not reproducible
         options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = RANDOM_SEED
         options.ba_global_frames_ratio = options.ba_global_points_ratio = 1.4   # fewer global
         options.ba_global_max_refinements, options.ba_local_max_refinements = 2, 1  # adjustments
         registered = iter(range(3, photos + 1))       # the first callback follows the initial pair
+        pycolmap.set_random_seed(RANDOM_SEED)         # COLMAP's PRNG lives on from an earlier run
         models = pycolmap.incremental_mapping(
             str(workdir / "database.db"), str(image_dir), str(workdir / "sparse"), options,
             next_image_callback=lambda: progress(min(next(registered, photos), photos), photos))
