@@ -13,8 +13,10 @@ from aeromap.frame import Frame
 from aeromap.sfm import (
     COLMAP_SHIFT,
     Prior,
+    SfmConfig,
     _colmap_camera,
     _pose,
+    feature_count,
     feature_reduction,
     fuse_datum,
     place_on_datum,
@@ -64,6 +66,14 @@ def _pose_from_matrix(R_cw: np.ndarray, t: np.ndarray) -> Pose:
 @pytest.mark.parametrize("width, reduction", [(4000, 4), (3600, 4), (1600, 2), (1400, 1), (800, 1), (8000, 8)])
 def test_feature_reduction_keeps_sifts_first_octave_at_least_the_feature_width(width, reduction):
     assert feature_reduction(width, 1500) == reduction
+
+
+def test_feature_count_follows_the_decoded_area_up_to_the_cap():
+    config = SfmConfig()
+    assert feature_count(800, 600, 1, config) == 2400                 # 0.48 Mpx × 5,000
+    assert feature_count(4000, 3000, 4, config) == 3750               # decoded 1000 × 750
+    assert feature_count(8000, 6000, 4, config) == config.max_features
+    assert feature_count(4000, 3000, 4, replace(config, features_per_mpx=1000)) == 750
 
 
 def test_pairs_are_neighbours_whose_footprints_overlap():
