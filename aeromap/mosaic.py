@@ -360,8 +360,8 @@ def _accumulate(num: list[np.ndarray], den: list[np.ndarray], stack: np.ndarray,
 
 
 def blend_box(mask: np.ndarray, levels: int) -> tuple[slice, slice]:
-    """Where a photo labelled ``mask`` (rows, cols) of a window enters the blend: the box around
-    ``mask`` grown by :func:`pad_for` ``(levels)``, its start on the ``2**levels`` lattice and
+    """Where a photo labelled ``mask`` (rows, cols, not empty) of a window enters the blend: the
+    box around ``mask`` grown by :func:`pad_for` ``(levels)``, its start on the ``2**levels`` lattice and
     its end on it too or at the window's edge, so that its pyramid levels nest in the window's.
 
     A level-``L`` weight pyramid reaches ``2 (2^L − 1)`` pixels past the mask, and the bands
@@ -633,6 +633,7 @@ def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g
 
 
 def _decode_task(task: tuple[Frame, int]) -> tuple[np.ndarray | None, str | None]:
+    """:func:`~aeromap.frame.decode_photo` in a worker."""
     return decode_photo(*task)
 
 
