@@ -118,8 +118,8 @@ def feature_reduction(width: int, feature_width: int) -> int:
 
 def feature_count(width: int, height: int, reduction: int, config: SfmConfig) -> int:
     """How many features to keep of a ``width`` × ``height`` photo decoded at 1/``reduction``:
-    in proportion to the decoded area, so that small photos do not load the adjustment with
-    points the matching cannot separate, up to ``config.max_features``."""
+    in proportion to the decoded area (matching is quadratic in the count, and small photos
+    gain little from more), up to ``config.max_features``."""
     decoded_mpx = (width // reduction) * (height // reduction) / 1e6
     return min(config.max_features, max(1, round(config.features_per_mpx * decoded_mpx)))
 
