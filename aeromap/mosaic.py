@@ -638,25 +638,33 @@ def _decode_task(task: tuple[Frame, int]) -> tuple[np.ndarray | None, str | None
 
 
 def _coverage(scene: _Scene, sub: Grid, terrain: Terrain, cache: PhotoCache) -> list[tuple]:
-    """For the photos that see ``sub``: ``(scene index, part, map_x, map_y, cost, blind)``, with
-    ``part`` the (rows, cols) slices of ``sub`` their maps cover, ``cost`` (rows, cols) of
-    ``sub``, the tan of the off-nadir angle (+inf where the photo does not see the surface), and
-    ``blind`` (rows, cols) of ``sub``, the pixels hidden by the DSM (see :func:`_hide`)."""
+    """For the photos that see ``sub``: ``(scene index, part, map_x, map_y, cost, blind)`` (see
+    :func:`_project`)."""
     seen = []
-    for k, (frame, box) in enumerate(zip(scene.frames, scene.boxes)):
-        part = sub.slices(box)
-        if part is None:
-            continue
-        cam = frame.camera.scaled(1 / cache.reduction)
-        map_x, map_y, score = project_grid(frame, sub.part(*part), terrain, cam)
-        blind = _hide(scene, k, sub.part(*part), terrain, score)
-        if np.isfinite(score).any() or blind.any():
-            cost = np.full(sub.shape, np.inf, np.float32)
-            cost[part] = score
-            full = np.zeros(sub.shape, bool)
-            full[part] = blind
-            seen.append((k, part, map_x, map_y, cost, full))
+    for k in range(len(scene.frames)):
+        projected = _project(scene, k, sub, terrain, cache)
+        if projected is not None and (np.isfinite(projected[3]).any() or projected[4].any()):
+            seen.append((k, *projected))
     return seen
+
+
+def _project(scene: _Scene, k: int, sub: Grid, terrain: Terrain, cache: PhotoCache) -> tuple | None:
+    """Photo ``k`` projected onto ``sub`` at the cache's reduction: ``(part, map_x, map_y, cost,
+    blind)``, with ``part`` the (rows, cols) slices of ``sub`` its maps cover, ``cost`` (rows,
+    cols) of ``sub``, the tan of the off-nadir angle (+inf where the photo does not see the
+    surface), and ``blind`` (rows, cols) of ``sub``, the pixels hidden by the DSM (see
+    :func:`_hide`); None if its seen bounds miss ``sub``."""
+    part = sub.slices(scene.boxes[k])
+    if part is None:
+        return None
+    frame = scene.frames[k]
+    map_x, map_y, score = project_grid(frame, sub.part(*part), terrain, frame.camera.scaled(1 / cache.reduction))
+    hidden_here = _hide(scene, k, sub.part(*part), terrain, score)
+    cost = np.full(sub.shape, np.inf, np.float32)
+    cost[part] = score
+    blind = np.zeros(sub.shape, bool)
+    blind[part] = hidden_here
+    return part, map_x, map_y, cost, blind
 
 
 def _hide(scene: _Scene, k: int, sub: Grid, terrain: Terrain, score: np.ndarray) -> np.ndarray:
@@ -742,16 +750,11 @@ def _project_box(scene: _Scene, k: int, padded: Grid, box: tuple[slice, slice], 
     (rows, cols) of the box (+inf where it does not see the surface) and its gain-corrected
     patch (rows, cols, 3) uint8 (None if it cannot be decoded)."""
     region = padded.part(*box)
-    shape = region.shape
-    cost = np.full(shape, np.inf, np.float32)
-    part = region.slices(scene.boxes[k])
-    if part is None:
-        return cost, np.zeros(shape + (3,), np.uint8)
-    cam = scene.frames[k].camera.scaled(1 / cache.reduction)
-    map_x, map_y, score = project_grid(scene.frames[k], region.part(*part), terrain, cam)
-    _hide(scene, k, region.part(*part), terrain, score)
-    cost[part] = score
-    return cost, _sample(scene, k, part, map_x, map_y, shape, cache)
+    projected = _project(scene, k, region, terrain, cache)
+    if projected is None:
+        return np.full(region.shape, np.inf, np.float32), np.zeros(region.shape + (3,), np.uint8)
+    part, map_x, map_y, cost, _ = projected
+    return cost, _sample(scene, k, part, map_x, map_y, region.shape, cache)
 
 
 def _settle(labels: np.ndarray, costs: list[np.ndarray], boxes: list[tuple[slice, slice]]) -> None:
