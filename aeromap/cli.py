@@ -15,7 +15,6 @@ from pathlib import Path
 
 import click
 from rich.console import Console
-from rich.logging import RichHandler
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -91,13 +90,21 @@ class StageProgress:
             self.bars.stop()
 
 
+class OneLineLog(logging.Handler):
+    """Log records as single unwrapped lines on stderr ("warning: …"), above the progress bars."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        console.print(f"{record.levelname.lower()}: {self.format(record)}", soft_wrap=True, markup=False,
+                      highlight=False)
+
+
 @click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="aeromap")
 @click.option("-v", "--verbose", is_flag=True, help="Log each stage's details.")
 def main(verbose: bool) -> None:
     """aeromap: aerial mapping and observation with drones."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s",
-                        handlers=[RichHandler(console=console, show_path=False)])
+                        handlers=[OneLineLog()])
     import cv2
 
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # aeromap names bad files itself
@@ -277,9 +284,12 @@ def _summarise(report: dict, out: Path) -> None:
     rows, cols = report["size_px"]
     click.echo(f"orthophoto: {out / 'orthophoto.tif'}  ({cols} x {rows} px at {report['resolution_m']:.3f} m, "
                f"{report['crs']})")
+    from aeromap.photos import Rejected, rejection_lines
+
     click.echo(f"photos: {report['photos_used']} used of {report['photos_total']}")
-    for item in report["photos_rejected"]:
-        click.echo(f"  rejected {item['image']}: {item['reason']}")
+    rejected = [Rejected(item["image"], item["reason"]) for item in report["photos_rejected"]]
+    for line in rejection_lines(rejected, report["photos_total"]):
+        click.echo(f"  {line}")
     if "occlusion" in report:
         occ = report["occlusion"]
         click.echo(f"occlusion: {occ['occluded_area_m2']:.1f} m² hidden from some photos; "

@@ -262,7 +262,7 @@ def decode_photo(frame: Frame, reduction: int) -> tuple[np.ndarray | None, str |
     or None and the reason."""
     flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
              8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
-    image = cv2.imread(str(frame.path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+    image = cv2.imread(str(frame.path), flags)   # EXIF orientation applied, as Photo.width/height
     if image is None:
         return None, "cannot decode the image"
     expected = frame.camera.scaled(1 / reduction)

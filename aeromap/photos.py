@@ -15,14 +15,16 @@ Angles follow docs/coordinates.md (DJI convention). Every failure to read one ph
 
 from __future__ import annotations
 
+import hashlib
 import html
 import logging
 import math
 import re
 import struct
+import warnings
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import asdict, dataclass, fields
-from datetime import datetime
+from dataclasses import asdict, dataclass, fields, replace
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +48,7 @@ NO_GPS = "no GPS position in EXIF or XMP"
 _JPEG_HEAD_BYTES = 256 * 1024  # XMP of JPEGs sits in the APP1 segments near the start
 _EOI_WINDOW_BYTES = 64 * 1024  # how far from the end a JPEG's end-of-image marker may be
 _EXIF_IFD, _GPS_IFD = 0x8769, 0x8825
+_QUARTER_TURNS = frozenset({5, 6, 7, 8})  # EXIF orientations that swap width and height
 _TIFF_XMP_TAG, _GDAL_METADATA_TAG, _BITS_PER_SAMPLE_TAG = 700, 42112, 258
 
 #: Errors Pillow and the parsers below raise on broken files; wrapped into PhotoError.
@@ -55,7 +58,7 @@ _READ_ERRORS = (
 )
 
 # EXIF tag ids by name, in the IFD Pillow keeps them in.
-_IFD0_TAGS = {271: "Make", 272: "Model", 306: "DateTime"}
+_IFD0_TAGS = {271: "Make", 272: "Model", 274: "Orientation", 306: "DateTime"}
 _EXIF_TAGS = {
     36867: "DateTimeOriginal", 37386: "FocalLength", 41989: "FocalLengthIn35mmFilm",
     41486: "FocalPlaneXResolution", 41488: "FocalPlaneResolutionUnit",
@@ -125,7 +128,7 @@ class Photo:
     """What aeromap knows about one photo, from its headers only."""
 
     path: Path
-    width: int  # pixels as stored (EXIF orientation not applied)
+    width: int  # pixels as displayed (EXIF orientation applied, as OpenCV decodes them)
     height: int
     bands: int  # 1 for grey / radiometric thermal, 3 for RGB
     time: datetime | None  # DateTimeOriginal, else DateTime; naive local time as written
@@ -150,8 +153,17 @@ class Photo:
 
     @property
     def has_gps(self) -> bool:
-        """True when the photo has a horizontal position."""
-        return self.lat is not None and self.lon is not None
+        """True when the photo has a horizontal position (not the 0, 0 of a camera without a fix)."""
+        return _valid_position(self.lat, self.lon)
+
+    @property
+    def gps_problem(self) -> str | None:
+        """Why the photo has no usable position, or None."""
+        if self.has_gps:
+            return None
+        if self.lat is None or self.lon is None:
+            return NO_GPS
+        return f"GPS position {self.lat:g}, {self.lon:g} is not a fix (the camera had none)"
 
     def camera(self) -> Camera:
         """A distortion-free camera from the EXIF focal tags (raises InputError without any)."""
@@ -211,9 +223,11 @@ def scan(
 ) -> Scan:
     """Read every JPEG/TIFF photo in ``folder`` (not recursive, sorted by name).
 
-    Files that cannot be read, and photos without a position when ``require_gps``, are returned
-    as :class:`Rejected` and logged as warnings. Files in other image formats (PNG, DNG …) are not
-    read but logged once; other files are ignored. ``progress(i, n)`` is called after each photo.
+    Files that cannot be read, photos without a position when ``require_gps``, files in other
+    image formats (PNG, DNG …) and repeats of the same file are returned as :class:`Rejected`
+    and logged one line per reason (:func:`summarise_rejected`); other files are ignored. A time
+    far from the others' is dropped (:func:`_forget_implausible_times`). ``progress(i, n)`` is
+    called after each photo.
     Raises :class:`InputError` when ``folder`` is not a folder or holds no JPEG or TIFF photos.
     """
     folder = Path(folder)
@@ -221,19 +235,85 @@ def scan(
         raise InputError(f"{folder}: not a folder")
     files = sorted((p for p in folder.iterdir() if p.is_file()), key=lambda p: p.name)
     photo_files = [p for p in files if p.suffix.lower() in PHOTO_EXTENSIONS]
-    others = sorted({p.suffix.lower() for p in files if p.suffix.lower() in OTHER_IMAGE_EXTENSIONS})
+    others = [p for p in files if p.suffix.lower() in OTHER_IMAGE_EXTENSIONS]
     if not photo_files:
-        hint = f" (only other image formats: {', '.join(others)})" if others else ""
+        kinds = sorted({p.suffix.lower() for p in others})
+        hint = f" (only other image formats: {', '.join(kinds)})" if kinds else ""
         raise InputError(f"{folder}: no JPEG or TIFF photos found{hint}")
-    if others:
-        log.warning("%s: ignoring images in formats aeromap does not read: %s", folder,
-                    ", ".join(others))
     result = Scan(photos=[], rejected=[])
+    for path in others:
+        result.rejected.append(Rejected(path.name, f"{path.suffix[1:].upper()} is not read: convert it to JPEG or TIFF"))
     for i, path in enumerate(photo_files, start=1):
         _scan_one(path, require_gps, result)
         if progress is not None:
             progress(i, len(photo_files))
+    result.photos, copies = _drop_copies(result.photos)
+    result.rejected += copies
+    result.photos = _forget_implausible_times(result.photos)
+    summarise_rejected(result.rejected, len(files), folder)
     return result
+
+
+def summarise_rejected(rejected: list[Rejected], total: int, folder: Path) -> None:
+    """Log the rejected files one line per reason (:func:`rejection_lines`), not one per file."""
+    for line in rejection_lines(rejected, total):
+        log.warning("%s: %s", folder, line)
+
+
+def rejection_lines(rejected: list[Rejected], total: int) -> list[str]:
+    """One line per reason: how many of ``total`` files, the reason, the first few names; when
+    most lack a position, what to do."""
+    by_reason: dict[str, list[str]] = {}
+    for item in rejected:
+        by_reason.setdefault(item.reason, []).append(item.image)
+    lines = []
+    for reason, names in by_reason.items():
+        shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+        advice = ""
+        if reason == NO_GPS and 2 * len(names) > total:
+            advice = ("; aeromap places photos by their GPS: geotag them from the flight log "
+                      "(e.g. exiftool -geotag track.gpx) or give their poses with --cameras")
+        lines.append(f"{len(names)} of {total} rejected: {reason}: {shown}{advice}")
+    return lines
+
+
+def _drop_copies(photos: list[Photo]) -> tuple[list[Photo], list[Rejected]]:
+    """The photos without repeats of the same file content (the first by name is kept), and the
+    repeats as rejected. Only files of equal size are hashed."""
+    by_size: dict[int, list[Photo]] = {}
+    for photo in photos:
+        by_size.setdefault(photo.path.stat().st_size, []).append(photo)
+    first_of: dict[str, str] = {}
+    copies: dict[str, str] = {}
+    for same_size in (group for group in by_size.values() if len(group) > 1):
+        for photo in same_size:
+            content = hashlib.sha256(photo.path.read_bytes()).hexdigest()
+            if content in first_of:
+                copies[photo.name] = first_of[content]
+            else:
+                first_of[content] = photo.name
+    kept = [p for p in photos if p.name not in copies]
+    return kept, [Rejected(name, f"the same file as {original}") for name, original in copies.items()]
+
+
+#: A photo taken further than this from the median time of the others has a clock that was not set.
+PLAUSIBLE_TIME_SPAN = timedelta(days=30)
+
+
+def _forget_implausible_times(photos: list[Photo]) -> list[Photo]:
+    """The photos, with the time of any taken implausibly far from the others' (a camera clock that
+    was not set) dropped and said once: capture order then falls back to file names."""
+    times = sorted(p.time for p in photos if p.time is not None)
+    if len(times) < 3:
+        return photos
+    median = times[len(times) // 2]
+    wrong = [p for p in photos if p.time is not None and abs(p.time - median) > PLAUSIBLE_TIME_SPAN]
+    for p in wrong:
+        years = abs(p.time - median).days / 365.25
+        log.warning("%s: taken %s, %.1f years from the other photos (%s): its clock was not set; "
+                    "its time is not used", p.name, p.time.isoformat(" "), years, median.date())
+    wrong_names = {p.name for p in wrong}
+    return [replace(p, time=None) if p.name in wrong_names else p for p in photos]
 
 
 def is_thermal(
@@ -278,8 +358,7 @@ def _scan_one(path: Path, require_gps: bool, result: Scan) -> None:
         if photo.has_gps or not require_gps:
             result.photos.append(photo)
             return
-        reason = NO_GPS
-    log.warning("%s: rejected: %s", path.name, reason)
+        reason = photo.gps_problem
     result.rejected.append(Rejected(image=path.name, reason=reason))
 
 
@@ -302,9 +381,13 @@ def _read_photo(path: Path) -> Photo:
     if kind is None:
         raise _fail(path, "not a JPEG or TIFF image (unknown format)")
     try:
-        img = Image.open(path)
+        with warnings.catch_warnings():      # only the headers are read here: a large photo is no bomb
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(path)
     except UnidentifiedImageError as exc:
         raise _fail(path, f"corrupt {kind} header (not readable as an image)") from exc
+    except Image.DecompressionBombError as exc:
+        raise _fail(path, f"too large to decode ({exc})") from exc
     except _READ_ERRORS as exc:
         raise _fail(path, f"corrupt {kind} header ({exc})") from exc
     with img:
@@ -337,11 +420,14 @@ def _read_tail(f, size: int) -> bytes:
 
 def _build_photo(path: Path, img: Image.Image, exif: dict[str, Any], xmp: dict[str, str]) -> Photo:
     width, height = img.size
+    orientation = _orientation(exif)
+    if orientation in _QUARTER_TURNS:    # decoded turned a quarter: the size as displayed
+        width, height = height, width
     bands = 3 if img.mode in ("P", "PA") else len(img.getbands())
     make = _clean_text(exif.get("Make")) or xmp.get("tiff:Make", "").strip()
     model = _clean_text(exif.get("Model")) or xmp.get("tiff:Model", "").strip()
     lat, lon = _position(exif, xmp)
-    dewarp = xmp.get("drone-dji:DewarpData")
+    dewarp = xmp.get("drone-dji:DewarpData") if orientation == 1 else None  # in the sensor's axes
     return Photo(
         path=path, width=width, height=height, bands=bands,
         time=_parse_time(exif.get("DateTimeOriginal")) or _parse_time(exif.get("DateTime")),
@@ -403,17 +489,24 @@ def _high_bit_depth(img: Image.Image) -> bool:
     return any(isinstance(b, int) and b >= 16 for b in bits)
 
 
+def _orientation(exif: Mapping[str, Any]) -> int:
+    """The EXIF orientation (1–8), 1 when absent or unreadable."""
+    value = _to_float(exif.get("Orientation"))
+    return int(value) if value is not None and value in range(1, 9) else 1
+
+
 def _position(exif: Mapping[str, Any], xmp: Mapping[str, str]) -> tuple[float | None, float | None]:
-    """(lat, lon) in degrees from EXIF GPS, else DJI XMP; (None, None) when neither is valid."""
-    lat = _dms(exif.get("GPSLatitude"), exif.get("GPSLatitudeRef"), "S")
-    lon = _dms(exif.get("GPSLongitude"), exif.get("GPSLongitudeRef"), "W")
-    if _valid_position(lat, lon):
-        return lat, lon
-    lat = _first_float(xmp, _XMP_LAT)
-    lon = _first_float(xmp, _XMP_LON)
-    if _valid_position(lat, lon):
-        return lat, lon
-    return None, None
+    """(lat, lon) in degrees from EXIF GPS, else DJI XMP; when neither is valid, what the EXIF
+    (else the XMP) says, e.g. the 0, 0 of a camera without a fix, or (None, None)."""
+    exif_lat = _dms(exif.get("GPSLatitude"), exif.get("GPSLatitudeRef"), "S")
+    exif_lon = _dms(exif.get("GPSLongitude"), exif.get("GPSLongitudeRef"), "W")
+    xmp_lat, xmp_lon = _first_float(xmp, _XMP_LAT), _first_float(xmp, _XMP_LON)
+    for lat, lon in ((exif_lat, exif_lon), (xmp_lat, xmp_lon)):
+        if _valid_position(lat, lon):
+            return lat, lon
+    if exif_lat is not None and exif_lon is not None:
+        return exif_lat, exif_lon
+    return xmp_lat, xmp_lon
 
 
 def _valid_position(lat: float | None, lon: float | None) -> bool:

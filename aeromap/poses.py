@@ -22,8 +22,10 @@ def takeoff_height(photos: list[Photo]) -> float | None:
 
 
 def _headings(photos: list[Photo], xyz: np.ndarray) -> np.ndarray:
-    """Direction of travel (degrees from grid north) at each photo, in capture order."""
-    order = np.argsort([p.time.timestamp() if p.time else i for i, p in enumerate(photos)])
+    """Direction of travel (degrees from grid north) at each photo, in capture order: by time, or
+    by file name (the order given) when a photo's time is unknown."""
+    timed = all(p.time is not None for p in photos)
+    order = np.argsort([p.time.timestamp() for p in photos], kind="stable") if timed else np.arange(len(photos))
     headings = np.zeros(len(photos))
     for rank, i in enumerate(order):
         a, b = order[max(rank - 1, 0)], order[min(rank + 1, len(order) - 1)]

@@ -130,7 +130,7 @@ def extract_features(path: Path, reduction: int = 2, max_features: int = 8000,
     so that it runs in worker processes); none if it cannot be decoded."""
     flags = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
              8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
-    gray = cv2.imread(str(path), flags[reduction] | cv2.IMREAD_IGNORE_ORIENTATION)
+    gray = cv2.imread(str(path), flags[reduction])   # EXIF orientation applied, as Photo.width/height
     if gray is None:                       # reported as matching no other photo, not fatal
         log.warning("%s: cannot decode the image, no features", path)
         return Features(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8))
