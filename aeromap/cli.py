@@ -19,9 +19,18 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from aeromap import __version__
-from aeromap.errors import AeromapError
+from aeromap.errors import AeromapError, Interrupted
 
 console = Console(stderr=True)
+
+
+class Stopped(click.ClickException):
+    """Ctrl-C: one line saying where, and the shell's exit code for SIGINT."""
+
+    exit_code = 130
+
+    def show(self, file=None) -> None:
+        click.echo(f"Stopped: {self.message}", err=True)
 
 
 def friendly_errors(command):
@@ -31,10 +40,12 @@ def friendly_errors(command):
     def wrapper(*args, **kwargs):
         try:
             return command(*args, **kwargs)
+        except Interrupted as exc:
+            raise Stopped(str(exc)) from None
         except AeromapError as exc:
             raise click.ClickException(str(exc)) from exc
         except KeyboardInterrupt:
-            raise click.ClickException("interrupted; finished stages are kept in the output folder") from None
+            raise Stopped("interrupted") from None
         except OSError as exc:
             message = f"{exc.filename}: {exc.strerror or exc}" if exc.filename else str(exc)
             raise click.ClickException(message) from exc

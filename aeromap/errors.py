@@ -23,3 +23,11 @@ class GeoError(AeromapError):
 
 class ReconstructionError(AeromapError):
     """Poses or terrain could not be estimated from the photos."""
+
+
+class OutputError(AeromapError):
+    """An output cannot be written: the disk is full, or a file is in the way of a folder."""
+
+
+class Interrupted(AeromapError):
+    """The user stopped the run (Ctrl-C); the message says where and what was kept."""

@@ -46,6 +46,7 @@ import itertools
 import multiprocessing
 import os
 import re
+import signal
 import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
@@ -185,7 +186,9 @@ def _thread_env(threads: int) -> dict[str, str]:
 
 def _share_threads(threads: int) -> None:
     """Process initializer: this worker's share of the cores for numba, OpenCV and BLAS, so that
-    N workers running parallel kernels do not start N × cores threads."""
+    N workers running parallel kernels do not start N × cores threads. Ctrl-C is left to the
+    main process, which lets the running tasks end and cancels the rest."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     env = _thread_env(threads)
     if "numba" in sys.modules:                      # preloaded by the fork server: its thread pool
         import numba  # size is fixed (changing the variable now makes

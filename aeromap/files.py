@@ -3,11 +3,18 @@ once complete, so a stop or a full disk never leaves a half-written artefact und
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from aeromap.errors import AeromapError, OutputError
+
+#: Free space below which a failed write is put down to a full disk, whatever the library said.
+NEARLY_FULL_BYTES = 16 * 2**20
 
 
 def temporary_path(path: str | os.PathLike, keep_suffix: bool = True) -> Path:
@@ -23,15 +30,51 @@ def temporary_path(path: str | os.PathLike, keep_suffix: bool = True) -> Path:
 @contextmanager
 def atomic_path(path: str | os.PathLike, keep_suffix: bool = True) -> Iterator[Path]:
     """Yield a :func:`temporary_path` beside ``path`` (its folder made if missing); rename it to
-    ``path`` only if the block succeeds, remove it otherwise."""
+    ``path`` only if the block succeeds, remove it otherwise. A write that fails on a full disk
+    raises :class:`OutputError` naming ``path`` and "no space left"."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent)
     tmp = temporary_path(path, keep_suffix)
     try:
         yield tmp
         os.replace(tmp, path)
+    except AeromapError:
+        raise
+    except Exception as exc:
+        if disk_full(exc, path.parent):
+            free = shutil.disk_usage(path.parent).free
+            raise OutputError(f"{path}: no space left on the device ({free / 2**20:.1f} MB free)") from exc
+        raise
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def make_folder(folder: str | os.PathLike) -> None:
+    """Make ``folder`` and its parents; :class:`OutputError` if a file is in the way."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        in_the_way = next((p for p in [folder, *folder.parents] if p.exists() and not p.is_dir()), folder)
+        raise OutputError(f"{in_the_way}: is a file, not a folder: give another output folder") from exc
+
+
+def disk_full(exc: BaseException, folder: Path) -> bool:
+    """Whether ``exc`` (or an exception it came from) is a full disk: ENOSPC, GDAL's or libtiff's
+    "No space left", or an I/O error with almost nothing free in ``folder``."""
+    chain, seen = [], set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        chain.append(exc)
+        exc = exc.__cause__ or exc.__context__
+    if any(getattr(e, "errno", None) == errno.ENOSPC or "no space left" in str(e).lower() for e in chain):
+        return True
+    if not any(isinstance(e, OSError) or type(e).__module__.startswith("rasterio") for e in chain):
+        return False
+    try:
+        return shutil.disk_usage(folder).free < NEARLY_FULL_BYTES
+    except OSError:
+        return False
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

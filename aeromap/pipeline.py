@@ -25,7 +25,7 @@ from pyproj import CRS
 
 from aeromap.camera import load_cameras, save_cameras
 from aeromap.dsm import DsmConfig, dsm_from_photos
-from aeromap.errors import AeromapError, InputError
+from aeromap.errors import AeromapError, InputError, Interrupted, OutputError
 from aeromap.execute import Executor, SerialExecutor, make_executor
 from aeromap.files import atomic_path
 from aeromap.frame import Frame, footprint, median_gsd, seen_frames
@@ -113,17 +113,45 @@ def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height:
 def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress | None = None) -> dict:
     """Map the photos in ``photos_dir`` into the folder ``out``; returns the report (also written).
 
-    If a stage fails, ``report.json`` still records the error and the stages that ran, and the
-    finished stages' artefacts stay for ``resume``.
+    If a stage fails or is interrupted, ``report.json`` still records the error and the stages
+    that ran, the finished stages' artefacts stay for ``resume``, and the error says so.
     """
     config.check()
+    check_output_folder(photos_dir, out)
     project = Project(out, resume=config.resume)
     try:
         with _executor(config) as executor:
             return _run_stages(project, photos_dir, config, executor, progress)
+    except KeyboardInterrupt:
+        message = f"interrupted in stage {project.current or 'photos'}"
+        raise Interrupted(_record_failure(project, message, "run the same command with --resume to go on")) from None
+    except OutputError as exc:
+        raise OutputError(_record_failure(project, str(exc), "free some space and run the same command with "
+                                                             "--resume")) from exc
     except AeromapError as exc:
-        project.write_report({"error": str(exc)})
+        _record_failure(project, str(exc))
         raise
+
+
+def check_output_folder(photos_dir, out) -> None:
+    """Refuse an output folder that is a file or the photo folder itself (its outputs would be
+    taken for photos); a folder inside the photo folder is fine (photos are not looked for there)."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise OutputError(f"{out}: is a file, not a folder: give another output folder")
+    if Path(photos_dir).is_dir() and Path(out).resolve() == Path(photos_dir).resolve():
+        raise InputError(f"{out}: is the photo folder; give another output folder (a subfolder will do)")
+
+
+def _record_failure(project: Project, message: str, advice: str = "") -> str:
+    """Write ``report.json`` with the error; the message with what was kept and ``advice``."""
+    kept = [name for name in project.stages if (project.stage_dir / f"{name}.json").is_file()]
+    full = message + (f"; kept: the stages {', '.join(kept)} in {project.root}" if kept else "")
+    full += f"; {advice}" if advice and kept else ""
+    try:
+        project.write_report({"error": full})
+    except (AeromapError, OSError) as exc:
+        log.warning("report.json not written: %s", exc)
+    return full
 
 
 def _executor(config: MapConfig) -> Executor:

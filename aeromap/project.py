@@ -21,7 +21,7 @@ from pathlib import Path
 
 import psutil
 
-from aeromap.files import atomic_path
+from aeromap.files import atomic_path, make_folder
 
 log = logging.getLogger(__name__)
 
@@ -79,8 +79,9 @@ class Project:
 
     def __init__(self, root: str | os.PathLike, resume: bool = False):
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        make_folder(self.root)
         self.stages: dict[str, dict] = {}
+        self.current: str | None = None     # the stage running now
         if resume:
             for path in sorted(self.stage_dir.glob("*.json")):
                 self.stages[path.stem] = {**json.loads(path.read_text()), "resumed": True}
@@ -121,8 +122,10 @@ class Project:
         sampler.start()
         start = time.perf_counter()
         log.info("stage %s: started", name)
+        self.current = name
         try:
             yield info
+            self.current = None
         finally:
             info["seconds"] = round(time.perf_counter() - start, 3)
             info["peak_mb"] = round(sampler.stop(), 1)
