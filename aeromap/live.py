@@ -43,7 +43,7 @@ from aeromap.frame import Frame, PhotoCache, footprint, gsd, project_pixels, red
 from aeromap.geodesy import crs_name, site_crs
 from aeromap.photos import PHOTO_EXTENSIONS, Photo, read_photo
 from aeromap.poses import frames_from_tags, takeoff_height
-from aeromap.rasters import check_raster
+from aeromap.rasters import Grid, check_raster
 from aeromap.terrain import Terrain
 from aeromap.web.tiles import TILE, WEB_MERCATOR, parent_from_children, tile_res, tiles_to_cog, zoom_for
 from aeromap.web.tilestore import LAYER, TileStore, blend, tile_affine
@@ -98,7 +98,8 @@ class Site:
 
 @dataclass
 class State:
-    """``live/state.json``: the site and the photos done (with their file's size and time)."""
+    """``live/state.json``: the site and the photos done (with their file's size and time, and their
+    latitude and longitude for the orthophoto's UTM zone)."""
 
     site: Site | None = None
     done: dict[str, dict] = field(default_factory=dict)
@@ -147,7 +148,8 @@ class LiveMap:
         start = time.perf_counter()
         stamp = _stamp(path)
         try:
-            frame = self._frame(read_photo(path))
+            photo = read_photo(path)
+            frame = self._frame(photo)
             image = self._cache.get(frame)
             if image is None:
                 raise PhotoError(f"{path.name}: {self._cache.failed.pop(frame.name)}")
@@ -163,7 +165,8 @@ class LiveMap:
             return self._reject(path, stamp, exc)
         parents = self._refresh_parents(touched)
         self.store.flush()
-        self.state.done[path.name] = {"stamp": stamp, "tiles": len(touched), "at": time.time(), **aligned}
+        self.state.done[path.name] = {"stamp": stamp, "tiles": len(touched), "at": time.time(),
+                                      "lat": photo.lat, "lon": photo.lon, **aligned}
         self.state.version += 1
         self._publish()
         self.state.save(self.state_path)
@@ -315,8 +318,23 @@ class LiveMap:
                 on_photo(result)
 
     def export(self, path) -> Path:
-        """The top zoom's tiles as one RGBA COG in web mercator (e.g. ``orthophoto.tif``)."""
-        return tiles_to_cog(self.out / LAYER, self.state.site.zoom, path, self.config.ext)
+        """The top zoom's tiles warped window by window into one RGBA COG on :meth:`export_grid`
+        (e.g. ``orthophoto.tif``), in the site's UTM CRS like ``aeromap map``'s orthophoto (the
+        tiles themselves stay web mercator)."""
+        return tiles_to_cog(self.out / LAYER, self.state.site.zoom, self.export_grid(), path, self.config.ext)
+
+    def export_grid(self) -> Grid:
+        """The exported orthophoto's grid: in the UTM zone of the mapped photos' mean position
+        (:func:`aeromap.geodesy.site_crs`, as ``aeromap map`` chooses it), covering everything
+        mapped, its pixels the top-zoom tiles' ground size at the map's centre latitude (to 2
+        significant digits, as ``aeromap map`` rounds the GSD)."""
+        site = self.state.site
+        placed = [(d["lat"], d["lon"]) for d in self.state.done.values() if "lat" in d]
+        # a state written before the positions were kept: the zone of the first photo
+        crs = crs_name(site_crs(*zip(*placed))) if placed else site.crs
+        w, s, e, n = self.state.bounds
+        res = float(f"{tile_res(site.zoom, (s + n) / 2):.2g}")
+        return Grid.covering(crs, transform_bounds("EPSG:4326", crs, w, s, e, n, densify_pts=21), res)
 
     def close(self) -> None:
         self.store.close()

@@ -8,18 +8,25 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
+import morecantile
 import numpy as np
 import pytest
 import rasterio
 from click.testing import CliRunner
+from pyproj import Transformer
+from rasterio.crs import CRS
 from rasterio.enums import Resampling
 from rasterio.vrt import WarpedVRT
 
 from aeromap.cli import main
+from aeromap.geodesy import site_crs
 from aeromap.live import LiveMap, State
+from aeromap.photos import read_photo
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.quality import measure_offsets
-from aeromap.web.tiles import decode, parent_from_children, tile_path
+from aeromap.rasters import Grid
+from aeromap.web.tiles import TILE, WEB_MERCATOR, decode, parent_from_children, tile_path, tile_res
 
 
 def photos(survey: Path) -> list[Path]:
@@ -32,7 +39,7 @@ def tiles_of(out: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def live_map(small_survey, tmp_path_factory) -> tuple[Path, LiveMap]:
-    """Every photo of the small survey added one by one, and the top zoom exported."""
+    """Every photo of the small survey added one by one, and the top zoom exported (in UTM)."""
     out = tmp_path_factory.mktemp("live")
     live = LiveMap(out)
     results = [live.add(p) for p in photos(small_survey)]
@@ -52,6 +59,7 @@ def test_live_map_equals_the_batch_quick_map(small_survey, live_map, tmp_path):
     assert offsets.rmse_m < 0.5 * batch["gsd_m"]
     # pixel by pixel too: the same photos blended the same way (the seams' feathering differs a little)
     with rasterio.open(out / "orthophoto.tif") as live_src, rasterio.open(tmp_path / "batch" / "orthophoto.tif") as src:
+        assert live_src.crs == src.crs == CRS.from_user_input(batch["crs"])     # the same UTM zone
         with WarpedVRT(src, crs=live_src.crs, transform=live_src.transform, width=live_src.width,
                        height=live_src.height, resampling=Resampling.bilinear) as vrt:
             batch_rgba, live_rgba = vrt.read().astype(int), live_src.read().astype(int)
@@ -63,6 +71,45 @@ def test_live_map_equals_the_batch_quick_map(small_survey, live_map, tmp_path):
     truth = measure_offsets(out / "orthophoto.tif", small_survey / "truth" / "ortho.tif", res=batch["gsd_m"],
                             block=128)
     assert truth.rmse_m > 5 * offsets.rmse_m
+
+
+def test_orthophoto_is_a_cog_in_the_site_utm_zone(small_survey, live_map):
+    """The exported orthophoto lies in the UTM zone ``aeromap map`` picks for the same photos, at
+    the top zoom's pixel size, and holds the tiles' pixels at the same places (warped here
+    independently: pyproj and OpenCV instead of GDAL)."""
+    out, live = live_map
+    tags = [read_photo(p) for p in photos(small_survey)]
+    with rasterio.open(out / "orthophoto.tif") as src:
+        assert src.crs == CRS.from_user_input(site_crs([t.lat for t in tags], [t.lon for t in tags]))
+        assert src.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG" and src.overviews(1)
+        assert src.count == 4 and src.dtypes[0] == "uint8" and src.res[0] == src.res[1]
+        lat = float(np.mean([t.lat for t in tags]))
+        assert abs(src.res[0] / tile_res(live.state.site.zoom, lat) - 1) < 0.05
+        grid = Grid(src.crs, src.bounds.left, src.bounds.top, src.res[0], src.shape)
+        ortho = src.read().astype(int)
+    tiles = _tiles_on(out, live.state.site.zoom, grid).astype(int)
+    both = (tiles[3] == 255) & (ortho[3] == 255)
+    assert both.sum() > 0.8 * both.size
+    difference = np.abs(tiles[:3] - ortho[:3]).max(axis=0)[both]
+    assert np.median(difference) <= 1 and np.percentile(difference, 99) <= 3
+    with rasterio.open(small_survey / "truth" / "ortho.tif") as truth:
+        assert truth.crs == src.crs
+
+
+def _tiles_on(out: Path, zoom: int, grid: Grid) -> np.ndarray:
+    """The top-zoom tiles sampled (bilinear) at the pixel centres of ``grid``: (4, rows, cols) uint8."""
+    found = {(int(f.parent.name), int(f.stem)): f for f in (out / "ortho" / str(zoom)).glob("*/*.png")}
+    x0, y0 = min(x for x, _ in found), min(y for _, y in found)
+    mosaic = np.zeros(((max(y for _, y in found) - y0 + 1) * TILE, (max(x for x, _ in found) - x0 + 1) * TILE, 4),
+                      np.uint8)
+    for (x, y), path in found.items():
+        mosaic[(y - y0) * TILE:(y - y0 + 1) * TILE, (x - x0) * TILE:(x - x0 + 1) * TILE] = np.moveaxis(decode(path), 0, 2)
+    corner = WEB_MERCATOR.xy_bounds(morecantile.Tile(x0, y0, zoom))
+    px = (corner.right - corner.left) / TILE
+    e, n = np.meshgrid(*grid.centres())
+    x, y = Transformer.from_crs(grid.crs, "EPSG:3857", always_xy=True).transform(e, n)
+    cols, rows = ((x - corner.left) / px - 0.5).astype(np.float32), ((corner.top - y) / px - 0.5).astype(np.float32)
+    return np.moveaxis(cv2.remap(mosaic, cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), 2, 0)
 
 
 def test_parents_are_merged_from_their_children(live_map):
@@ -105,8 +152,6 @@ def test_a_photo_added_twice_changes_nothing(small_survey, tmp_path):
 
 
 def _pixels(data: bytes) -> np.ndarray:
-    import cv2
-
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
 
 

@@ -8,7 +8,8 @@ where there is no data; tiles with no data at all are not written. The tile grid
 ``WebMercatorQuad`` (the one of OSM, Google and Leaflet).
 
 Live mapping (:mod:`aeromap.live`) uses the other half: :func:`parent_from_children` merges four
-tiles into their parent, to refresh the pyramid above the tiles a new photo touched.
+tiles into their parent, to refresh the pyramid above the tiles a new photo touched, and
+:func:`tiles_to_cog` warps the top zoom's tiles back into a COG in the site's UTM CRS.
 """
 
 from __future__ import annotations
@@ -26,9 +27,8 @@ import numpy as np
 import rasterio
 from rasterio.crs import CRS
 from rasterio.enums import Resampling
-from rasterio.transform import from_bounds
+from rasterio.transform import Affine, from_bounds
 from rasterio.warp import reproject, transform_bounds
-from rasterio.windows import Window
 
 from aeromap.errors import InputError
 from aeromap.execute import make_executor
@@ -37,6 +37,8 @@ from aeromap.rasters import CogWriter, Grid
 
 TILE = 256
 WEB_MERCATOR = morecantile.tms.get("WebMercatorQuad")
+#: The tiles' CRS, as rasterio takes it.
+WEB_MERCATOR_CRS = CRS.from_epsg(3857)
 #: Ground size of a tile at zoom 0 on the equator, metres (2π × the WGS84 semi-major axis).
 EQUATOR = 2 * math.pi * 6378137.0
 #: Tiles per task handed to a worker.
@@ -265,19 +267,45 @@ def write_pmtiles(folder, path, tileset: TileSet, ext: str = "png") -> int:
     return len(found)
 
 
-def tiles_to_cog(folder, zoom: int, path, ext: str = "png") -> Path:
-    """The tiles of one zoom under ``folder`` as an RGBA COG in EPSG:3857 (one tile in memory)."""
-    found = [(int(f.parent.name), int(f.stem)) for f in Path(folder).glob(f"{zoom}/*/*.{ext}")]
-    if not found:
+def tiles_to_cog(folder, zoom: int, grid: Grid, path, ext: str = "png", block: int = 1024) -> Path:
+    """The tiles of one zoom under ``folder`` warped onto ``grid`` (any CRS, its pixels about the
+    tiles' size; GDAL, bilinear, alpha-aware) as an RGBA COG, one ``block`` × ``block`` window at a
+    time: a window reads only the tiles it meets, so memory stays bounded whatever the map's size."""
+    if not any(Path(folder).glob(f"{zoom}/*/*.{ext}")):
         raise InputError(f"{folder}: no tiles at zoom {zoom}")
-    xs, ys = [x for x, _ in found], [y for _, y in found]
-    x0, y0 = min(xs), min(ys)
-    corner = WEB_MERCATOR.xy_bounds(morecantile.Tile(x0, y0, zoom))
-    px = (corner.right - corner.left) / TILE
-    grid = Grid(CRS.from_epsg(3857), corner.left, corner.top, px,
-                ((max(ys) - y0 + 1) * TILE, (max(xs) - x0 + 1) * TILE))
     with CogWriter(path, grid) as writer:
-        for x, y in found:
-            writer.write(Window((x - x0) * TILE, (y - y0) * TILE, TILE, TILE),
-                         decode(tile_path(folder, zoom, x, y, ext)))
+        for window in grid.windows(block):
+            part = grid.window_grid(window)
+            source = _tiles_under(folder, zoom, part, ext)
+            if source is None:                  # no tile there: left transparent
+                continue
+            rgba = np.zeros((4, *part.shape), np.uint8)
+            reproject(source[0], rgba, src_transform=source[1], src_crs=WEB_MERCATOR_CRS,
+                      dst_transform=part.transform, dst_crs=grid.crs, resampling=Resampling.bilinear,
+                      src_alpha=4, dst_alpha=4)
+            writer.write(window, rgba)
     return Path(path)
+
+
+def _tiles_under(folder, zoom: int, grid: Grid, ext: str) -> tuple[np.ndarray, Affine] | None:
+    """The tiles of ``zoom`` under ``grid`` (with a margin of two tile pixels for the interpolation)
+    side by side: (4, rows, cols) uint8 RGBA, transparent where a tile is missing, and its affine
+    transform in EPSG:3857 (metres, y up); None if none of them exists."""
+    size = EQUATOR / 2 ** zoom                           # a tile's side, EPSG:3857 metres
+    pad = 2 * size / TILE
+    w, s, e, n = transform_bounds(grid.crs, WEB_MERCATOR_CRS, *grid.bounds, densify_pts=21)
+    last = 2 ** zoom - 1
+    col = lambda x: min(max(int(math.floor((x + EQUATOR / 2) / size)), 0), last)
+    row = lambda y: min(max(int(math.floor((EQUATOR / 2 - y) / size)), 0), last)
+    x0, x1, y0, y1 = col(w - pad), col(e + pad), row(n + pad), row(s - pad)
+    rgba = np.zeros((4, (y1 - y0 + 1) * TILE, (x1 - x0 + 1) * TILE), np.uint8)
+    found = False
+    for y in range(y0, y1 + 1):
+        for x in range(x0, x1 + 1):
+            tile = decode(tile_path(folder, zoom, x, y, ext))
+            if tile is not None:
+                rgba[:, (y - y0) * TILE:(y - y0 + 1) * TILE, (x - x0) * TILE:(x - x0 + 1) * TILE] = tile
+                found = True
+    if not found:
+        return None
+    return rgba, Affine(size / TILE, 0.0, x0 * size - EQUATOR / 2, 0.0, -size / TILE, EQUATOR / 2 - y0 * size)
