@@ -36,17 +36,27 @@ def atomic_path(path: str | os.PathLike, keep_suffix: bool = True) -> Iterator[P
     make_folder(path.parent)
     tmp = temporary_path(path, keep_suffix)
     try:
-        yield tmp
-        os.replace(tmp, path)
+        with full_disk_named(path):
+            yield tmp
+            os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def full_disk_named(path: str | os.PathLike) -> Iterator[None]:
+    """Turn a failure of the block on a full disk (:func:`disk_full`) into an
+    :class:`OutputError` naming ``path`` and "no space left"; other errors pass unchanged."""
+    folder = Path(path).parent
+    try:
+        yield
     except AeromapError:
         raise
     except Exception as exc:
-        if disk_full(exc, path.parent):
-            free = shutil.disk_usage(path.parent).free
+        if disk_full(exc, folder):
+            free = shutil.disk_usage(folder).free
             raise OutputError(f"{path}: no space left on the device ({free / 2**20:.1f} MB free)") from exc
         raise
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def make_folder(folder: str | os.PathLike) -> None:

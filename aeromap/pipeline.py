@@ -96,15 +96,58 @@ class MapConfig:
 # ---------------------------------------------------------------------------------- terrain
 
 
-def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height: float | None) -> Terrain:
-    """The DEM of ``config`` in the site CRS, or a level plane at ``plane_height`` under the photos."""
+def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height: float | None,
+                 takeoff: float | None = None) -> Terrain:
+    """The DEM of ``config`` in the site CRS (checked against the photos: :func:`check_dem`), or a
+    level plane at ``plane_height`` under the photos."""
     if config.dem is not None:
-        return Terrain.from_dem(config.dem, crs)
+        terrain = Terrain.from_dem(config.dem, crs)
+        check_dem(terrain, frames, takeoff, config.dem)
+        return terrain
     if plane_height is None:
         raise InputError("the photos carry no relative altitude, so the ground height is unknown: "
                          "give --dem FILE or --ground-height METRES")
     centre = np.median([f.pose.C[:2] for f in frames], axis=0)
     return Terrain.level(crs, plane_height, (float(centre[0]), float(centre[1])))
+
+
+#: Metres per foot: DEMs of the US and UK are often in (international) feet.
+FOOT = 0.3048
+
+
+def check_dem(dem: Terrain, frames: list[Frame], takeoff: float | None, path) -> None:
+    """Refuse a DEM that does not lie under the photos, or whose heights disagree with theirs:
+    the cameras' heights above it should match their heights above the take-off point (the
+    relative altitude) within 15 m or 60 % (the terrain's own rise and fall); a DEM in feet or
+    on another vertical datum (ellipsoid against geoid: tens of metres) does not."""
+    cams = np.array([f.pose.C for f in frames])
+    ground = dem.heights_at(cams[:, 0], cams[:, 1])
+    under = np.isfinite(ground)
+    if not under.any():
+        left, bottom, right, top = dem.grid.bounds
+        e, n = np.median(cams[:, :2], axis=0)
+        away = np.hypot(max(left - e, 0, e - right), max(bottom - n, 0, n - top))
+        raise InputError(f"{path}: does not cover the photos: its extent in {crs_name(dem.grid.crs)} lies "
+                         f"{away / 1000:.1f} km from them (is its CRS right?)")
+    if under.sum() < len(frames):
+        log.warning("%s: %d of %d photos are not over the DEM; only the ground it covers is mapped", path,
+                    len(frames) - under.sum(), len(frames))
+    camera_z, dem_z = float(np.median(cams[under, 2])), float(np.median(ground[under]))
+    if takeoff is None:
+        if camera_z > dem_z:
+            return
+        flying, hint = None, f"the DEM (median {dem_z:.1f} m) lies above the cameras (median {camera_z:.1f} m)"
+    else:
+        flying = camera_z - takeoff
+        if abs((camera_z - dem_z) - flying) <= max(15.0, 0.6 * flying):
+            return
+        hint = (f"its heights under the photos (median {dem_z:.1f} m) are {dem_z - takeoff:+.1f} m from the photos' "
+                f"take-off height ({takeoff:.1f} m, GPS altitude − relative altitude)")
+    in_feet = camera_z - FOOT * dem_z
+    if in_feet > 0 and (flying is None or abs(in_feet - flying) <= max(15.0, 0.6 * flying)):
+        raise InputError(f"{path}: {hint}: its heights look like feet (× {FOOT} they agree): convert them to metres")
+    raise InputError(f"{path}: {hint}: on another vertical datum (ellipsoid against geoid) or wrong? "
+                     "Shift it to the photos' datum")
 
 
 # ------------------------------------------------------------------------------------- run
@@ -197,7 +240,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
 
     terrain, grid, gsd = _terrain(project, inputs["terrain"], config, crs, frames, points, takeoff)
     if config.mode is Mode.TRUE:
-        terrain, grid = _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"))
+        terrain, grid = _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"), takeoff)
 
     if not project.finished("ortho", inputs["ortho"]):
         with project.stage("ortho", inputs["ortho"]) as info:
@@ -285,7 +328,7 @@ def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames
             grid, gsd = output_grid(frames, terrain, config.resolution)
         else:
             plane = config.ground_height if config.ground_height is not None else takeoff
-            terrain = load_terrain(config, crs, frames, plane)
+            terrain = load_terrain(config, crs, frames, plane, takeoff)
             grid, gsd = output_grid(frames, terrain, config.resolution)
             dtm_grid = Grid.covering(crs, grid.bounds, max(10 * grid.res, 0.5))
             write_heights(project.dtm, terrain.sample(dtm_grid), dtm_grid)
@@ -294,7 +337,7 @@ def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames
 
 
 def _surface(project: Project, inputs: dict, config: MapConfig, frames: list[Frame], dtm: Terrain, grid: Grid,
-             executor: Executor, progress) -> tuple[Terrain, Grid]:
+             executor: Executor, progress, takeoff: float | None) -> tuple[Terrain, Grid]:
     """The ``dsm`` stage of true mode: ``--dsm`` reprojected into the site CRS, or a DSM matched
     from the photos over the mosaic's extent (holes filled from ``dtm``); writes ``dsm.tif``.
     Returns the DSM and the mosaic's grid over it."""
@@ -304,6 +347,7 @@ def _surface(project: Project, inputs: dict, config: MapConfig, frames: list[Fra
         with project.stage("dsm", inputs) as info:
             if config.dsm is not None:
                 dsm = Terrain.from_dem(config.dsm, grid.crs)
+                check_dem(dsm, frames, takeoff, config.dsm)
                 info.update(source=str(config.dsm))
             else:
                 dsm, matched = dsm_from_photos(frames, dtm, grid.bounds, config.matching, executor, progress)

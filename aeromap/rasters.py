@@ -5,6 +5,7 @@ All writes go to a temporary name first and are renamed when complete (atomic ar
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 import warnings
@@ -21,7 +22,7 @@ from rasterio.transform import Affine
 from rasterio.windows import Window
 
 from aeromap.errors import GeoError, InputError
-from aeromap.files import atomic_path, temporary_path
+from aeromap.files import atomic_path, full_disk_named, make_folder, temporary_path
 
 NODATA_HEIGHT = -9999.0
 
@@ -151,20 +152,23 @@ class CogWriter:
     def __init__(self, path, grid: Grid, bands: int = 4):
         self.path = Path(path)
         self.grid = grid
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        make_folder(self.path.parent)
         self._tmp = temporary_path(self.path.with_name(self.path.stem + "_blocks.tif"))
-        self._dst = open_rgba(self._tmp, grid, bands=bands)
+        with full_disk_named(self.path):
+            self._dst = open_rgba(self._tmp, grid, bands=bands)
         self.publish_seconds = 0.0
 
     def write(self, window: Window, rgba: np.ndarray) -> None:
         """``rgba``: (bands, rows, cols) uint8 for ``window``."""
-        self._dst.write(rgba, window=window)
+        with full_disk_named(self.path):
+            self._dst.write(rgba, window=window)
 
     def close(self) -> None:
         """Finish the COG (DEFLATE, 512 px blocks, overviews) and remove the block file."""
         start = time.perf_counter()
-        self._dst.close()
         try:
+            with full_disk_named(self.path):
+                self._dst.close()
             with atomic_path(self.path) as tmp:
                 rio_copy(
                     self._tmp, tmp, driver="COG", COMPRESS="DEFLATE", PREDICTOR="2", LEVEL="1",
@@ -182,5 +186,6 @@ class CogWriter:
         if exc_type is None:
             self.close()
         else:
-            self._dst.close()
+            with contextlib.suppress(Exception):    # the error being raised says what went wrong
+                self._dst.close()
             self._tmp.unlink(missing_ok=True)

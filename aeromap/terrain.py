@@ -16,6 +16,7 @@ import numpy as np
 import rasterio
 import scipy.sparse as sparse
 from numba import njit
+from rasterio._err import CPLE_BaseError  # GDAL errors (rasterio exports no public base)
 from rasterio.enums import Resampling
 from rasterio.errors import NotGeoreferencedWarning
 from rasterio.warp import calculate_default_transform, reproject
@@ -54,7 +55,9 @@ class Terrain:
                 src = rasterio.open(path)
             with src:
                 if src.crs is None:
-                    raise GeoError(f"{path}: the DEM has no CRS")
+                    raise GeoError(f"{path}: the DEM has no CRS: assign the one its coordinates are in "
+                                   f"({_assign_hint(path, crs)})")
+                _check_degrees(path, src, crs)
                 transform, width, height = calculate_default_transform(
                     src.crs, crs, src.width, src.height, *src.bounds)
                 res = max(abs(transform.a), abs(transform.e))
@@ -65,9 +68,15 @@ class Terrain:
                           dst_nodata=np.nan, resampling=Resampling.bilinear)
         except rasterio.errors.RasterioIOError as exc:
             raise InputError(f"{path}: cannot read the DEM ({exc})") from exc
+        except CPLE_BaseError as exc:
+            raise GeoError(f"{path}: cannot be reprojected into {crs.to_string()} ({exc}): is its CRS right?") from exc
         if not np.isfinite(heights).any():
             raise InputError(f"{path}: the DEM holds no valid heights")
         return cls(heights, grid)
+
+    def heights_at(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Bilinear heights at world points ``(e, n)`` (N,), NaN outside."""
+        return np.array([height_at(self.heights, self.geo, float(x), float(y)) for x, y in zip(e, n)])
 
     @property
     def geo(self) -> np.ndarray:
@@ -89,6 +98,19 @@ class Terrain:
         out = np.empty(grid.shape, np.float32)
         sample_grid(self.heights, self.geo, e, n, out)
         return out
+
+
+def _check_degrees(path, src, site) -> None:
+    """A DEM whose CRS is geographic must have an extent in degrees: else the CRS is wrong."""
+    left, bottom, right, top = src.bounds
+    if src.crs.is_geographic and not (-180 <= left <= right <= 360 and -90 <= bottom <= top <= 90):
+        raise GeoError(f"{path}: its CRS ({src.crs.to_string()}) is in degrees but its extent "
+                       f"({left:.0f}, {bottom:.0f}, {right:.0f}, {top:.0f}) is not: the CRS is wrong; assign the "
+                       f"right one ({_assign_hint(path, site)})")
+
+
+def _assign_hint(path, site) -> str:
+    return f"gdal_edit.py -a_srs {site.to_string()} {Path(path).name} if it is in the photos' UTM zone"
 
 
 @njit(cache=True, inline="always")
