@@ -196,7 +196,9 @@ def _share_threads(threads: int) -> None:
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     os.environ.update(env)                          # for libraries not imported yet
     if "cv2" in sys.modules:
-        sys.modules["cv2"].setNumThreads(threads)
+        cv2 = sys.modules["cv2"]
+        cv2.setNumThreads(threads)
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # aeromap names bad files itself
 
 
 class ProcessExecutor(Executor):

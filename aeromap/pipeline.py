@@ -25,7 +25,7 @@ from pyproj import CRS
 
 from aeromap.camera import load_cameras, save_cameras
 from aeromap.dsm import DsmConfig, dsm_from_photos
-from aeromap.errors import AeromapError, InputError, Interrupted, OutputError
+from aeromap.errors import AeromapError, InputError, Interrupted, OutputError, ReconstructionError
 from aeromap.execute import Executor, SerialExecutor, make_executor
 from aeromap.files import atomic_path
 from aeromap.frame import Frame, footprint, median_gsd, seen_frames
@@ -38,6 +38,7 @@ from aeromap.project import Project, digest, file_signature
 from aeromap.rasters import Grid, write_heights
 from aeromap.sfm import Prior, SfmConfig, reconstruct
 from aeromap.terrain import Terrain, fit_dtm
+from aeromap.trust import distrust, lost_pieces
 
 log = logging.getLogger(__name__)
 
@@ -230,13 +231,13 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     epsg = crs_name(crs)
     inputs = stage_inputs(config, found.photos)
 
-    points, rms = None, None
+    points, rms, fallback = None, None, None
     if config.mode is not Mode.QUICK and config.cameras is None:
         priors = {p.name: Prior.of(p, config.sfm) for p in found.photos}
         frames, points, adjusted = _adjust(project, inputs["sfm"], frames, priors, config, executor, epsg, takeoff,
                                            progress)
         rejected += [Rejected(r["image"], r["reason"]) for r in adjusted["rejected"]]
-        rms = adjusted["reprojection_rms_px"]
+        rms, fallback = adjusted["reprojection_rms_px"], adjusted.get("fallback")
 
     terrain, grid, gsd = _terrain(project, inputs["terrain"], config, crs, frames, points, takeoff)
     if config.mode is Mode.TRUE:
@@ -266,6 +267,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
         "photos_used": len(used),
         "photos_rejected": [{"image": r.image, "reason": r.reason} for r in rejected],
         "reprojection_rms_px": rms,
+        **({"poses_from_tags": f"the reconstruction is not used: {fallback}"} if fallback else {}),
         "gsd_m": gsd,
         "resolution_m": grid.res,
         "extent": list(grid.bounds),
@@ -297,20 +299,51 @@ def stage_inputs(config: MapConfig, photos: list[Photo]) -> dict[str, dict]:
 
 def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
             executor: Executor, epsg: str, takeoff: float | None,
-            progress: Progress | None) -> tuple[list[Frame], np.ndarray, dict]:
-    """The ``sfm`` stage: adjusted frames, sparse points (3, N) and the stage's report."""
+            progress: Progress | None) -> tuple[list[Frame], np.ndarray | None, dict]:
+    """The ``sfm`` stage: the adjusted frames, sparse points (3, N) and the stage's report; or,
+    when the reconstruction fails or is not trusted (:func:`~aeromap.trust.distrust`), the
+    frames from the tags and no points, the reason in the report's ``fallback``."""
     if project.finished("sfm", inputs):
         _, known = load_cameras(project.cameras)
         frames = [replace(f, camera=known[f.name][0], pose=known[f.name][1]) for f in frames if f.name in known]
-        return frames, np.load(project.points), project.stages["sfm"]
+        points = np.load(project.points) if not project.stages["sfm"].get("fallback") else None
+        return frames, points, project.stages["sfm"]
     with project.stage("sfm", inputs) as info:
-        rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
-                          progress=progress)
-        save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in rec.frames])
-        with atomic_path(project.points) as tmp, open(tmp, "wb") as fh:
-            np.save(fh, rec.xyz)
-        info.update(rec.report)
-    return rec.frames, rec.xyz, info
+        try:
+            rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
+                              progress=progress)
+        except ReconstructionError as exc:
+            reason = str(exc)
+        else:
+            info.update(rec.report)
+            reason = distrust(rec.frames, {f.name: f for f in frames}, rec.xyz.shape[1], config.sfm.gps_sigma_h,
+                              {name for name, prior in priors.items() if prior.sigma_attitude is not None})
+        if reason:
+            log.warning("full mode: the reconstruction is not used (%s): every photo is placed by its GPS/IMU "
+                        "tags, as in quick mode", reason)
+            info.update(fallback=reason, rejected=[], reprojection_rms_px=None)
+            chosen, points = frames, None
+        else:
+            chosen, points = _with_lost_pieces(rec, frames, info), rec.xyz
+            with atomic_path(project.points) as tmp, open(tmp, "wb") as fh:
+                np.save(fh, points)
+        save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in chosen])
+    return chosen, points, info
+
+
+def _with_lost_pieces(rec, frames: list[Frame], info: dict) -> list[Frame]:
+    """The registered frames and, placed by their tags, the photos of pieces of the block that
+    were lost (:func:`~aeromap.trust.lost_pieces`); ``info`` says which."""
+    registered = {f.name for f in rec.frames}
+    unregistered = [f for f in frames if f.name not in registered]
+    lost = lost_pieces(unregistered, rec.frames, float(np.median(rec.xyz[2]))) if unregistered else []
+    if lost:
+        names = [f.name for f in lost]
+        log.warning("%d photos could not be registered and no registered photo sees their ground: placed by their "
+                    "tags: %s", len(lost), ", ".join(names[:3]) + (" …" if len(names) > 3 else ""))
+        info["placed_by_tags"] = names
+        info["rejected"] = [r for r in info["rejected"] if r["image"] not in names]
+    return rec.frames + lost
 
 
 def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames: list[Frame], points: np.ndarray | None,

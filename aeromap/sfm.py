@@ -27,7 +27,7 @@ import numpy as np
 import pycolmap
 
 from aeromap.camera import Camera, CameraModel, Pose
-from aeromap.errors import ReconstructionError
+from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor
 from aeromap.frame import Frame, footprint
 from aeromap.steps import StepTimes
@@ -285,7 +285,7 @@ def _prepare(db: Database, frames: list[Frame], origin: np.ndarray, priors: dict
     existing = {image.name: image.image_id for image in db.db.read_all_images()}
     if existing:
         if set(existing) != {f.name for f in frames}:
-            raise ReconstructionError(f"{db.path} holds other photos: remove it to start again")
+            raise InputError(f"{db.path} holds other photos: remove it to start again")
         return existing
     return db.add_photos(frames, origin, priors)
 

@@ -160,7 +160,8 @@ def test_a_failed_stage_keeps_the_finished_ones(small_survey, tmp_path, monkeypa
     with pytest.raises(AeromapError):
         map_small(small_survey, tmp_path, mode=Mode.QUICK)
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["error"] == "disk full" and {"photos", "poses", "terrain"} <= set(report["stages"])
+    assert report["error"].startswith("disk full; kept: the stages photos, poses, terrain")
+    assert {"photos", "poses", "terrain"} <= set(report["stages"])
     assert (tmp_path / "stages" / "terrain.json").exists() and (tmp_path / "dtm.tif").exists()
 
 
