@@ -30,12 +30,14 @@ MAX_OFF_NADIR_TAN = 1.5
 
 @dataclass(frozen=True)
 class Frame:
-    """A photo ready for orthorectification: file, camera (pixels as stored) and pose."""
+    """A photo ready for orthorectification: file, camera (pixels as decoded) and pose, and the
+    ``sensor`` that took it (make and model: in full mode, each sensor is calibrated on its own)."""
 
     name: str
     path: Path
     camera: Camera
     pose: Pose
+    sensor: str = ""
 
 
 @njit(cache=True, inline="always")

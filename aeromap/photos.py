@@ -256,13 +256,13 @@ def scan(
 
 def summarise_rejected(rejected: list[Rejected], total: int, folder: Path) -> None:
     """Log the rejected files one line per reason (:func:`rejection_lines`), not one per file."""
-    for line in rejection_lines(rejected, total):
-        log.warning("%s: %s", folder, line)
+    for line in rejection_lines(rejected, total, folder):
+        log.warning("%s", line)
 
 
-def rejection_lines(rejected: list[Rejected], total: int) -> list[str]:
-    """One line per reason: how many of ``total`` files, the reason, the first few names; when
-    most lack a position, what to do."""
+def rejection_lines(rejected: list[Rejected], total: int, folder: Path | None = None) -> list[str]:
+    """One line per reason: the file (in ``folder``) and why; or, for several, how many of
+    ``total`` files, why, and the first few names; when most lack a position, what to do."""
     by_reason: dict[str, list[str]] = {}
     for item in rejected:
         by_reason.setdefault(item.reason, []).append(item.image)
@@ -273,7 +273,10 @@ def rejection_lines(rejected: list[Rejected], total: int) -> list[str]:
         if reason == NO_GPS and 2 * len(names) > total:
             advice = ("; aeromap places photos by their GPS: geotag them from the flight log "
                       "(e.g. exiftool -geotag track.gpx) or give their poses with --cameras")
-        lines.append(f"{len(names)} of {total} rejected: {reason}: {shown}{advice}")
+        if len(names) == 1:
+            lines.append(f"{folder / names[0] if folder else names[0]}: rejected: {reason}{advice}")
+        else:
+            lines.append(f"{f'{folder}: ' if folder else ''}{len(names)} of {total} rejected: {reason}: {shown}{advice}")
     return lines
 
 

@@ -316,7 +316,10 @@ def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[st
             reason = str(exc)
         else:
             info.update(rec.report)
-            reason = distrust(rec.frames, {f.name: f for f in frames}, rec.xyz.shape[1], config.sfm.gps_sigma_h,
+            tagged = {f.name: f for f in frames}
+            sigma = (float(np.median([p.sigma_h for p in priors.values()])),
+                     float(np.median([p.sigma_v for p in priors.values()])))
+            reason = distrust(rec.frames, tagged, rec.xyz.shape[1], sigma,
                               {name for name, prior in priors.items() if prior.sigma_attitude is not None})
         if reason:
             log.warning("full mode: the reconstruction is not used (%s): every photo is placed by its GPS/IMU "
@@ -350,11 +353,13 @@ def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames
              takeoff: float | None) -> tuple[Terrain, Grid, float]:
     """The ``terrain`` stage: the DEM, the DTM fitted under ``points``, or a level plane; writes
     ``dtm.tif``. Returns the terrain, the mosaic's grid and the photos' GSD."""
-    if project.finished("terrain", inputs):
-        terrain = Terrain.from_dem(project.dtm, crs)
+    fitted = config.dem is None and points is not None
+    if project.finished("terrain", inputs):        # a DEM or plane is read again as it was, not from dtm.tif
+        plane = config.ground_height if config.ground_height is not None else takeoff
+        terrain = Terrain.from_dem(project.dtm, crs) if fitted else load_terrain(config, crs, frames, plane, takeoff)
         return (terrain, *output_grid(frames, terrain, config.resolution))
     with project.stage("terrain", inputs) as info:
-        if config.dem is None and points is not None:
+        if fitted:
             terrain, fit = fitted_terrain(frames, points, crs)
             info.update(source="sparse points", **fit)
             write_heights(project.dtm, terrain.heights, terrain.grid)

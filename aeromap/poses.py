@@ -66,7 +66,8 @@ def frames_from_tags(photos: list[Photo], crs: CRS, takeoff: float | None,
         except InputError as exc:
             rejected.append(Rejected(p.name, str(exc)))
     poses = poses_from_tags(usable, crs, takeoff) if usable else []
-    return [Frame(p.name, p.path, cam, pose) for p, cam, pose in zip(usable, cameras, poses)]
+    return [Frame(p.name, p.path, cam, pose, f"{p.make} {p.model}".strip())
+            for p, cam, pose in zip(usable, cameras, poses)]
 
 
 def frames_from_file(photos: list[Photo], path: Path, rejected: list[Rejected]) -> tuple[CRS, list[Frame]]:

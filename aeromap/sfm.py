@@ -182,8 +182,8 @@ def _colmap_camera(camera: Camera) -> pycolmap.Camera:
 
 
 class Database:
-    """The COLMAP database of a project: cameras (one per distinct camera model), one frame and
-    image per photo, its GPS prior, features and matches."""
+    """The COLMAP database of a project: cameras (one per sensor and camera model, each
+    calibrated on its own), one frame and image per photo, its GPS prior, features and matches."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -191,16 +191,17 @@ class Database:
 
     def add_photos(self, frames: list[Frame], origin: np.ndarray, priors: dict[str, Prior]) -> dict[str, int]:
         """Write cameras, rigs, frames, images and pose priors; returns ``{photo name: image id}``."""
-        sensors: dict[Camera, tuple[pycolmap.sensor_t, int]] = {}
+        sensors: dict[tuple[str, Camera], tuple[pycolmap.sensor_t, int]] = {}
         ids = {}
         for f in frames:
-            if f.camera not in sensors:
+            key = (f.sensor, f.camera)
+            if key not in sensors:
                 cid = self.db.write_camera(_colmap_camera(f.camera))
                 sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
                 rig = pycolmap.Rig()
                 rig.add_ref_sensor(sensor)
-                sensors[f.camera] = (sensor, self.db.write_rig(rig))
-            sensor, rig_id = sensors[f.camera]
+                sensors[key] = (sensor, self.db.write_rig(rig))
+            sensor, rig_id = sensors[key]
             image_id = self.db.write_image(pycolmap.Image(name=f.name, camera_id=sensor.id))
             data = pycolmap.data_t(sensor, image_id)
             frame = pycolmap.Frame()
@@ -273,7 +274,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
         adjusted = to_frames(rec, by_name, origin)
         xyz = sparse_points(rec, origin)
         adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
-    report = {"pairs": len(pairs), "registered": len(adjusted), "points": int(xyz.shape[1]),
+    report = {"pairs": len(pairs), "registered": len(adjusted), "cameras": len(rec.cameras), "points": int(xyz.shape[1]),
               **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": round(turned, 4),
               "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()}),
               "steps_s": steps.report()}

@@ -20,12 +20,13 @@ MAX_SCALE_ERROR = 0.2
 MAX_ATTITUDE_DEG = 10.0
 
 
-def distrust(adjusted: list[Frame], tagged: dict[str, Frame], points: int, sigma_h: float,
+def distrust(adjusted: list[Frame], tagged: dict[str, Frame], points: int, sigma: tuple[float, float],
              attitude_tagged: set[str]) -> str | None:
     """Why the adjusted block cannot be trusted, or None.
 
-    ``tagged``: each photo's frame from its tags, by name; ``sigma_h``: the GPS accuracy (m, 1σ);
-    ``attitude_tagged``: the photos whose tags carry an attitude."""
+    ``tagged``: each photo's frame from its tags, by name; ``sigma``: the tags' accuracy (m, 1σ)
+    horizontally and vertically; ``attitude_tagged``: the photos whose tags carry an attitude."""
+    sigma_h, sigma_v = sigma
     n = len(adjusted)
     if n < 3:
         return f"only {n} photos could be registered"
@@ -40,6 +41,9 @@ def distrust(adjusted: list[Frame], tagged: dict[str, Frame], points: int, sigma
     off = float(np.sqrt(np.mean(np.sum((adj - tag)[:, :2] ** 2, axis=1))))
     if off > max(3 * np.sqrt(2) * sigma_h, 5.0):
         return f"its cameras lie {off:.1f} m (RMS) from their GPS positions"
+    up = float(np.sqrt(np.mean((adj - tag)[:, 2] ** 2)))
+    if up > max(3 * sigma_v, 5.0):
+        return f"its cameras lie {up:.1f} m (RMS) above or below their tagged heights"
     turned = [_angle_deg(f.pose.R_wc, tagged[f.name].pose.R_wc) for f in adjusted if f.name in attitude_tagged]
     if turned and np.median(turned) > MAX_ATTITUDE_DEG:
         return f"its camera attitudes differ from the tags' by {np.median(turned):.0f}° (median)"
