@@ -38,7 +38,7 @@ from aeromap.project import Project, digest, file_signature
 from aeromap.rasters import Grid, write_heights
 from aeromap.sfm import Prior, SfmConfig, reconstruct
 from aeromap.terrain import Terrain, fit_dtm
-from aeromap.trust import distrust, lost_pieces
+from aeromap.trust import check_dem, distrust, lost_pieces
 
 log = logging.getLogger(__name__)
 
@@ -110,45 +110,6 @@ def load_terrain(config: MapConfig, crs: CRS, frames: list[Frame], plane_height:
                          "give --dem FILE or --ground-height METRES")
     centre = np.median([f.pose.C[:2] for f in frames], axis=0)
     return Terrain.level(crs, plane_height, (float(centre[0]), float(centre[1])))
-
-
-#: Metres per foot: DEMs of the US and UK are often in (international) feet.
-FOOT = 0.3048
-
-
-def check_dem(dem: Terrain, frames: list[Frame], takeoff: float | None, path) -> None:
-    """Refuse a DEM that does not lie under the photos, or whose heights disagree with theirs:
-    the cameras' heights above it should match their heights above the take-off point (the
-    relative altitude) within 15 m or 60 % (the terrain's own rise and fall); a DEM in feet or
-    on another vertical datum (ellipsoid against geoid: tens of metres) does not."""
-    cams = np.array([f.pose.C for f in frames])
-    ground = dem.heights_at(cams[:, 0], cams[:, 1])
-    under = np.isfinite(ground)
-    if not under.any():
-        left, bottom, right, top = dem.grid.bounds
-        e, n = np.median(cams[:, :2], axis=0)
-        away = np.hypot(max(left - e, 0, e - right), max(bottom - n, 0, n - top))
-        raise InputError(f"{path}: does not cover the photos: its extent in {crs_name(dem.grid.crs)} lies "
-                         f"{away / 1000:.1f} km from them (is its CRS right?)")
-    if under.sum() < len(frames):
-        log.warning("%s: %d of %d photos are not over the DEM; only the ground it covers is mapped", path,
-                    len(frames) - under.sum(), len(frames))
-    camera_z, dem_z = float(np.median(cams[under, 2])), float(np.median(ground[under]))
-    if takeoff is None:
-        if camera_z > dem_z:
-            return
-        flying, hint = None, f"the DEM (median {dem_z:.1f} m) lies above the cameras (median {camera_z:.1f} m)"
-    else:
-        flying = camera_z - takeoff
-        if abs((camera_z - dem_z) - flying) <= max(15.0, 0.6 * flying):
-            return
-        hint = (f"its heights under the photos (median {dem_z:.1f} m) are {dem_z - takeoff:+.1f} m from the photos' "
-                f"take-off height ({takeoff:.1f} m, GPS altitude − relative altitude)")
-    in_feet = camera_z - FOOT * dem_z
-    if in_feet > 0 and (flying is None or abs(in_feet - flying) <= max(15.0, 0.6 * flying)):
-        raise InputError(f"{path}: {hint}: its heights look like feet (× {FOOT} they agree): convert them to metres")
-    raise InputError(f"{path}: {hint}: on another vertical datum (ellipsoid against geoid) or wrong? "
-                     "Shift it to the photos' datum")
 
 
 # ------------------------------------------------------------------------------------- run
@@ -319,7 +280,7 @@ def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[st
             tagged = {f.name: f for f in frames}
             sigma = (float(np.median([p.sigma_h for p in priors.values()])),
                      float(np.median([p.sigma_v for p in priors.values()])))
-            reason = distrust(rec.frames, tagged, rec.xyz.shape[1], sigma,
+            reason = distrust(rec.frames, tagged, rec.xyz, sigma, takeoff,
                               {name for name, prior in priors.items() if prior.sigma_attitude is not None})
         if reason:
             log.warning("full mode: the reconstruction is not used (%s): every photo is placed by its GPS/IMU "
@@ -360,9 +321,10 @@ def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames
         return (terrain, *output_grid(frames, terrain, config.resolution))
     with project.stage("terrain", inputs) as info:
         if fitted:
-            terrain, fit = fitted_terrain(frames, points, crs)
+            fitted_dtm, fit = fitted_terrain(frames, points, crs)
             info.update(source="sparse points", **fit)
-            write_heights(project.dtm, terrain.heights, terrain.grid)
+            write_heights(project.dtm, fitted_dtm.heights, fitted_dtm.grid)
+            terrain = Terrain.from_dem(project.dtm, crs)   # as a resumed run reads it: the same mosaic
             grid, gsd = output_grid(frames, terrain, config.resolution)
         else:
             plane = config.ground_height if config.ground_height is not None else takeoff
@@ -379,9 +341,7 @@ def _surface(project: Project, inputs: dict, config: MapConfig, frames: list[Fra
     """The ``dsm`` stage of true mode: ``--dsm`` reprojected into the site CRS, or a DSM matched
     from the photos over the mosaic's extent (holes filled from ``dtm``); writes ``dsm.tif``.
     Returns the DSM and the mosaic's grid over it."""
-    if project.finished("dsm", inputs):
-        dsm = Terrain.from_dem(project.dsm, grid.crs)
-    else:
+    if not project.finished("dsm", inputs):
         with project.stage("dsm", inputs) as info:
             if config.dsm is not None:
                 dsm = Terrain.from_dem(config.dsm, grid.crs)
@@ -392,6 +352,7 @@ def _surface(project: Project, inputs: dict, config: MapConfig, frames: list[Fra
                 info.update(source="matched from the photos", **matched)
             write_heights(project.dsm, dsm.heights, dsm.grid)
             info.update(dsm_res_m=dsm.grid.res, dsm_size_px=list(dsm.grid.shape))
+    dsm = Terrain.from_dem(project.dsm, grid.crs)            # as a resumed run reads it: the same mosaic
     grid, _ = output_grid(frames, dsm, grid.res)
     return dsm, grid
 

@@ -1,43 +1,62 @@
-"""Whether full mode's reconstruction can be trusted, judged against the photos' own tags.
+"""Terrain and reconstructions judged against the photos' own tags.
 
-A block with too few tie points, or whose scale, position or attitudes the GPS/IMU tags
-contradict, is not used: every photo is placed by its tags (as in quick mode). A block that
-broke into pieces keeps its largest piece; the photos of the lost pieces (those whose ground no
-registered photo sees) are placed by their tags, the others stay out.
+A DEM or DSM must lie under the photos, its heights agreeing with theirs (:func:`check_dem`).
+A reconstruction with too few tie points, or whose scale, positions or attitudes the GPS/IMU tags
+contradict, is not used: every photo is placed by its tags, as in quick mode (:func:`distrust`).
+A block that broke into pieces keeps its largest piece; the photos of the lost pieces (whose
+ground no registered photo sees) are placed by their tags, the others stay out
+(:func:`lost_pieces`).
 """
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
+from aeromap.errors import InputError
 from aeromap.frame import Frame, footprint
+from aeromap.geodesy import crs_name
+from aeromap.terrain import Terrain
+
+log = logging.getLogger(__name__)
 
 #: Fewer tie points than this per registered photo: the adjustment rests on too little.
 MIN_POINTS_PER_PHOTO = 50
-#: The block's size may differ from the tags' by this fraction (when the tags span enough).
-MAX_SCALE_ERROR = 0.2
 #: Median angle between adjusted and tagged attitudes beyond which the tags contradict the block.
 MAX_ATTITUDE_DEG = 10.0
+#: Metres per foot: DEMs of the US and UK are often in (international) feet.
+FOOT = 0.3048
 
 
-def distrust(adjusted: list[Frame], tagged: dict[str, Frame], points: int, sigma: tuple[float, float],
-             attitude_tagged: set[str]) -> str | None:
+def heights_agree(camera_z: float, ground_z: float, takeoff: float) -> bool:
+    """Whether the cameras' height above a ground (m) matches their height above the take-off
+    point (the relative altitude) within 15 m or 60 %: the terrain's own rise and fall, not a
+    DEM in feet, on another vertical datum (tens of metres), or a block at the wrong scale."""
+    flying = camera_z - takeoff
+    return abs((camera_z - ground_z) - flying) <= max(15.0, 0.6 * flying)
+
+
+def distrust(adjusted: list[Frame], tagged: dict[str, Frame], xyz: np.ndarray, sigma: tuple[float, float],
+             takeoff: float | None, attitude_tagged: set[str]) -> str | None:
     """Why the adjusted block cannot be trusted, or None.
 
-    ``tagged``: each photo's frame from its tags, by name; ``sigma``: the tags' accuracy (m, 1σ)
-    horizontally and vertically; ``attitude_tagged``: the photos whose tags carry an attitude."""
+    ``tagged``: each photo's frame from its tags, by name; ``xyz``: the sparse points (3, N);
+    ``sigma``: the tags' accuracy (m, 1σ) horizontally and vertically; ``takeoff``: the take-off
+    height, if known; ``attitude_tagged``: the photos whose tags carry an attitude."""
     sigma_h, sigma_v = sigma
-    n = len(adjusted)
+    n, points = len(adjusted), xyz.shape[1]
     if n < 3:
         return f"only {n} photos could be registered"
     if points < MIN_POINTS_PER_PHOTO * n:
         return f"too few tie points ({points} for {n} photos)"
     adj = np.array([f.pose.C for f in adjusted])
     tag = np.array([tagged[f.name].pose.C for f in adjusted])
-    spread_adj = np.linalg.norm(adj[:, :2] - adj[:, :2].mean(axis=0), axis=1).mean()
-    spread_tag = np.linalg.norm(tag[:, :2] - tag[:, :2].mean(axis=0), axis=1).mean()
-    if spread_tag > 10 * sigma_h and abs(spread_adj / spread_tag - 1) > MAX_SCALE_ERROR:
-        return f"its size is {spread_adj / spread_tag:.2f} × what the GPS positions give"
+    camera_z, ground_z = float(np.median(adj[:, 2])), float(np.median(xyz[2]))
+    if takeoff is not None and not heights_agree(camera_z, ground_z, takeoff):
+        return (f"its scale is {(camera_z - ground_z) / (camera_z - takeoff):.2f} × what the tags give: "
+                f"its ground lies {camera_z - ground_z:.0f} m below the cameras, the relative altitude says "
+                f"{camera_z - takeoff:.0f} m")
     off = float(np.sqrt(np.mean(np.sum((adj - tag)[:, :2] ** 2, axis=1))))
     if off > max(3 * np.sqrt(2) * sigma_h, 5.0):
         return f"its cameras lie {off:.1f} m (RMS) from their GPS positions"
@@ -48,6 +67,38 @@ def distrust(adjusted: list[Frame], tagged: dict[str, Frame], points: int, sigma
     if turned and np.median(turned) > MAX_ATTITUDE_DEG:
         return f"its camera attitudes differ from the tags' by {np.median(turned):.0f}° (median)"
     return None
+
+
+def check_dem(dem: Terrain, frames: list[Frame], takeoff: float | None, path) -> None:
+    """Refuse a DEM that does not lie under the photos, or whose heights disagree with theirs
+    (:func:`heights_agree`; without a take-off height, only a DEM above the cameras), telling a
+    DEM in feet from one on another vertical datum."""
+    cams = np.array([f.pose.C for f in frames])
+    ground = dem.heights_at(cams[:, 0], cams[:, 1])
+    under = np.isfinite(ground)
+    if not under.any():
+        left, bottom, right, top = dem.grid.bounds
+        e, n = np.median(cams[:, :2], axis=0)
+        away = np.hypot(max(left - e, 0, e - right), max(bottom - n, 0, n - top))
+        raise InputError(f"{path}: does not cover the photos: its extent in {crs_name(dem.grid.crs)} lies "
+                         f"{away / 1000:.1f} km from them (is its CRS right?)")
+    if under.sum() < len(frames):
+        log.warning("%s: %d of %d photos are not over the DEM; only the ground it covers is mapped", path,
+                    len(frames) - under.sum(), len(frames))
+    camera_z, dem_z = float(np.median(cams[under, 2])), float(np.median(ground[under]))
+    if takeoff is None:
+        if camera_z > dem_z:
+            return
+        hint = f"the DEM (median {dem_z:.1f} m) lies above the cameras (median {camera_z:.1f} m)"
+    else:
+        if heights_agree(camera_z, dem_z, takeoff):
+            return
+        hint = (f"its heights under the photos (median {dem_z:.1f} m) are {dem_z - takeoff:+.1f} m from the photos' "
+                f"take-off height ({takeoff:.1f} m, GPS altitude − relative altitude)")
+    if camera_z > FOOT * dem_z and (takeoff is None or heights_agree(camera_z, FOOT * dem_z, takeoff)):
+        raise InputError(f"{path}: {hint}: its heights look like feet (× {FOOT} they agree): convert them to metres")
+    raise InputError(f"{path}: {hint}: on another vertical datum (ellipsoid against geoid) or wrong? "
+                     "Shift it to the photos' datum")
 
 
 def lost_pieces(unregistered: list[Frame], registered: list[Frame], ground: float) -> list[Frame]:

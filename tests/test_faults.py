@@ -537,7 +537,7 @@ APART = SurveySpec(**{**SMALL_SURVEY.__dict__, "side_overlap": 0.0})
 
 SFM_FAULTS = [
     ("no tie points", SMALL_SURVEY, blank, r"reconstruction is not used \(the photos could not be tied together"),
-    ("GPS the photos contradict", SMALL_SURVEY, gps_doubled, r"reconstruction is not used \(its (size|cameras)"),
+    ("GPS the photos contradict", SMALL_SURVEY, gps_doubled, r"reconstruction is not used \(its scale is"),
     ("a block in two pieces", APART, lambda folder: None, r"4 photos could not be registered.*placed by their tags"),
 ]
 
