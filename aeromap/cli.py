@@ -49,6 +49,10 @@ def friendly_errors(command):
         except OSError as exc:
             message = f"{exc.filename}: {exc.strerror or exc}" if exc.filename else str(exc)
             raise click.ClickException(message) from exc
+        except Exception as exc:        # a fault not foreseen: still one line; the traceback with -v
+            logging.getLogger("aeromap").info("the unforeseen error:", exc_info=True)
+            raise click.ClickException(f"unexpected {type(exc).__name__}: {exc} (the traceback: run with -v; "
+                                       "finished stages are kept for --resume)") from exc
 
     return wrapper
 

@@ -45,8 +45,8 @@ def atomic_path(path: str | os.PathLike, keep_suffix: bool = True) -> Iterator[P
 
 @contextmanager
 def full_disk_named(path: str | os.PathLike) -> Iterator[None]:
-    """Turn a failure of the block on a full disk (:func:`disk_full`) into an
-    :class:`OutputError` naming ``path`` and "no space left"; other errors pass unchanged."""
+    """Turn a failure of the block on a full disk (:func:`disk_full`) or for want of permission
+    into an :class:`OutputError` naming ``path`` and the cause; other errors pass unchanged."""
     folder = Path(path).parent
     try:
         yield
@@ -56,6 +56,8 @@ def full_disk_named(path: str | os.PathLike) -> Iterator[None]:
         if disk_full(exc, folder):
             free = shutil.disk_usage(folder).free
             raise OutputError(f"{path}: no space left on the device ({free / 2**20:.1f} MB free)") from exc
+        if isinstance(exc, PermissionError) or "permission denied" in str(exc).lower():
+            raise OutputError(f"{path}: cannot be written here (permission denied)") from exc
         raise
 
 

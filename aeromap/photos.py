@@ -28,6 +28,7 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from aeromap.camera import Camera
@@ -238,7 +239,7 @@ def scan(
     others = [p for p in files if p.suffix.lower() in OTHER_IMAGE_EXTENSIONS]
     if not photo_files:
         kinds = sorted({p.suffix.lower() for p in others})
-        hint = f" (only other image formats: {', '.join(kinds)})" if kinds else ""
+        hint = f" (only other image formats: {', '.join(kinds)})" if kinds else _in_subfolders(folder)
         raise InputError(f"{folder}: no JPEG or TIFF photos found{hint}")
     result = Scan(photos=[], rejected=[])
     for path in others:
@@ -252,6 +253,13 @@ def scan(
     result.photos = _forget_implausible_times(result.photos)
     summarise_rejected(result.rejected, len(files), folder)
     return result
+
+
+def _in_subfolders(folder: Path) -> str:
+    """A hint naming the subfolders that hold photos (they are not searched), or ''."""
+    holding = sorted(sub.name for sub in folder.iterdir() if sub.is_dir()
+                     and any(p.suffix.lower() in PHOTO_EXTENSIONS for p in sub.iterdir()))
+    return f" (subfolders are not searched; photos are in: {', '.join(holding[:3])})" if holding else ""
 
 
 def summarise_rejected(rejected: list[Rejected], total: int, folder: Path) -> None:
@@ -278,6 +286,28 @@ def rejection_lines(rejected: list[Rejected], total: int, folder: Path | None = 
         else:
             lines.append(f"{f'{folder}: ' if folder else ''}{len(names)} of {total} rejected: {reason}: {shown}{advice}")
     return lines
+
+
+#: A photo further than this from the others' median position belongs to another site.
+FAR_FROM_THE_OTHERS_M = 20_000.0
+
+
+def far_from_the_others(photos: list[Photo]) -> tuple[list[Photo], list[Rejected]]:
+    """The photos near the others and, rejected, those further than :data:`FAR_FROM_THE_OTHERS_M`
+    from the median position (a photo of another site, or a bad fix). Positions in degrees; the
+    distance on a sphere of 6371 km, east by the cosine of the latitude."""
+    if len(photos) < 3:
+        return photos, []
+    lat0, lon0 = np.median([p.lat for p in photos]), np.median([p.lon for p in photos])
+    near, far = [], []
+    for p in photos:
+        east = math.radians(p.lon - lon0) * math.cos(math.radians(lat0))
+        away = 6_371_000.0 * math.hypot(math.radians(p.lat - lat0), east)
+        if away <= FAR_FROM_THE_OTHERS_M:
+            near.append(p)
+        else:
+            far.append(Rejected(p.name, f"lies {away / 1000:.0f} km from the other photos (another site?)"))
+    return near, far
 
 
 def _drop_copies(photos: list[Photo]) -> tuple[list[Photo], list[Rejected]]:

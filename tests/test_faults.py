@@ -10,6 +10,7 @@ pieces, GPS the photos contradict, the four oblique DJI frames).
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -27,9 +28,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
+from click.testing import CliRunner
 from PIL import Image
 from rasterio.transform import from_origin
 
+from aeromap.cli import main
 from aeromap.simulate import SurveySpec
 from tests.conftest import SMALL_SURVEY, shared
 
@@ -156,6 +159,8 @@ PHOTO_FAULTS = [
     Fault("EXIF orientation 6", turned(6), used=6),
     Fault("EXIF orientation 8", turned(8), used=6),
     Fault("photos from two cameras", two_cameras, used=6),
+    Fault("a photo of another site", lambda f: resave(f / "SIM_0004.JPG", gps={2: (52.0, 0.0, 0.0)}),
+          line=r"SIM_0004\.JPG: rejected: lies 5\d\d km from the other photos", used=5),
     Fault("GPS 0, 0", lambda f: resave(f / "SIM_0002.JPG", gps={2: (0.0, 0.0, 0.0), 4: (0.0, 0.0, 0.0)}),
           line=r"SIM_0002\.JPG: rejected: GPS position 0, 0 is not a fix", used=5),
     Fault("a clock 20 years off", lambda f: resave(f / "SIM_0003.JPG", exif={0x9003: "2006:06:01 10:00:00"}),
@@ -397,22 +402,21 @@ def test_a_full_disk_is_named_and_resume_finishes(what, command, free_kib, named
     assert not list((kept / "out").rglob(".*tmp-*")) and not list((kept / "out").rglob("*.part"))
 
 
-@pytest.mark.parametrize("name", ["dtm.tif", "report.json"])
-def test_a_small_file_that_cannot_be_written_for_space_is_named(name, tiny, tiny_map, tmp_path, monkeypatch):
+INJECTED = [("dtm.tif", errno.ENOSPC, "no space left on the device"),
+            ("report.json", errno.ENOSPC, "no space left on the device"),
+            ("orthophoto.tif", errno.EACCES, r"cannot be written here \(permission denied\)")]
+
+
+@pytest.mark.parametrize("name, code, cause", INJECTED, ids=[f"{n}-{errno.errorcode[c]}" for n, c, _ in INJECTED])
+def test_a_file_that_cannot_be_written_is_named(name, code, cause, tiny, tiny_map, tmp_path, monkeypatch):
     """The disk fills just as the DTM or the report is written (a few KiB each, so by injection:
-    their write fails with ENOSPC): the message names the file, the finished stages stay, and
-    ``--resume`` finishes the job with the same map."""
-    import errno
-
-    from click.testing import CliRunner
-
-    from aeromap.cli import main
-
+    their write fails with ENOSPC), or the folder refuses the orthophoto: the message names the
+    file and the cause, the finished stages stay, and ``--resume`` finishes the job."""
     real = os.replace
 
     def full_disk_at(src, dst, *args, **kwargs):
         if Path(dst).name == name:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+            raise (PermissionError if code == errno.EACCES else OSError)(code, os.strerror(code), str(dst))
         return real(src, dst, *args, **kwargs)
 
     command = ["map", str(tiny / "images"), "-o", str(tmp_path / "out"), "--mode", "quick", "--quiet"]
@@ -420,10 +424,35 @@ def test_a_small_file_that_cannot_be_written_for_space_is_named(name, tiny, tiny
         patch.setattr(os, "replace", full_disk_at)
         result = CliRunner().invoke(main, command)
     assert result.exit_code == 1
-    the_line(result.stderr, rf"^Error: .*{name}: no space left on the device.*kept: the stages photos, poses")
+    the_line(result.stderr, rf"^Error: .*{name}: {cause}.*kept: the stages photos, poses")
     assert not list((tmp_path / "out").rglob(".*tmp-*"))
     assert CliRunner().invoke(main, [*command, "--resume"]).exit_code == 0
     np.testing.assert_array_equal(ortho_pixels(tmp_path / "out"), ortho_pixels(tiny_map))
+
+
+def test_photos_in_subfolders_are_pointed_to(tiny, tmp_path):
+    shutil.copytree(tiny / "images", tmp_path / "card" / "DCIM")
+    result = aeromap("map", tmp_path / "card", "-o", tmp_path / "out", "--mode", "quick", "--quiet")
+    assert result.returncode == 1
+    the_line(result.stderr, r"^Error: .*card: no JPEG or TIFF photos found \(subfolders are not searched; "
+                            r"photos are in: DCIM\)")
+
+
+def test_an_unforeseen_error_is_one_line_too(tiny, tmp_path, monkeypatch):
+    """A fault aeromap did not foresee (here a bug injected into the terrain stage): one line
+    naming it, no traceback unless -v, the finished stages kept."""
+    import aeromap.pipeline
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(aeromap.pipeline, "load_terrain", broken)
+    result = CliRunner().invoke(main, ["map", str(tiny / "images"), "-o", str(tmp_path / "out"), "--mode", "quick",
+                                       "--quiet"])
+    assert result.exit_code == 1 and "Traceback" not in result.stderr
+    the_line(result.stderr, r"^Error: unexpected ZeroDivisionError: float division by zero \(the traceback: run "
+                            r"with -v")
+    assert (tmp_path / "out" / "stages" / "poses.json").exists()
 
 
 # ----------------------------------------------------------------------------- interruptions
