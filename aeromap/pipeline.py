@@ -283,8 +283,7 @@ def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[st
             tagged = {f.name: f for f in frames}
             sigma = (float(np.median([p.sigma_h for p in priors.values()])),
                      float(np.median([p.sigma_v for p in priors.values()])))
-            reason = distrust(rec.frames, tagged, rec.xyz, sigma, takeoff,
-                              {name for name, prior in priors.items() if prior.sigma_attitude is not None})
+            reason = distrust(rec.frames, tagged, rec.xyz, sigma, takeoff)
         if reason:
             log.warning("full mode: the reconstruction is not used (%s): every photo is placed by its GPS/IMU "
                         "tags, as in quick mode", reason)

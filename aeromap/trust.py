@@ -1,7 +1,7 @@
 """Terrain and reconstructions judged against the photos' own tags.
 
 A DEM or DSM must lie under the photos, its heights agreeing with theirs (:func:`check_dem`).
-A reconstruction with too few tie points, or whose scale, positions or attitudes the GPS/IMU tags
+A reconstruction with too few tie points, or whose scale or positions the GPS/IMU tags
 contradict, is not used: every photo is placed by its tags, as in quick mode (:func:`distrust`).
 A block that broke into pieces keeps its largest piece; the photos of the lost pieces (whose
 ground no registered photo sees) are placed by their tags, the others stay out
@@ -23,8 +23,6 @@ log = logging.getLogger(__name__)
 
 #: Fewer tie points than this per registered photo: the adjustment rests on too little.
 MIN_POINTS_PER_PHOTO = 50
-#: Median angle between adjusted and tagged attitudes beyond which the tags contradict the block.
-MAX_ATTITUDE_DEG = 10.0
 #: Metres per foot: DEMs of the US and UK are often in (international) feet.
 FOOT = 0.3048
 
@@ -38,12 +36,14 @@ def heights_agree(camera_z: float, ground_z: float, takeoff: float) -> bool:
 
 
 def distrust(adjusted: list[Frame], tagged: dict[str, Frame], xyz: np.ndarray, sigma: tuple[float, float],
-             takeoff: float | None, attitude_tagged: set[str]) -> str | None:
+             takeoff: float | None) -> str | None:
     """Why the adjusted block cannot be trusted, or None.
 
     ``tagged``: each photo's frame from its tags, by name; ``xyz``: the sparse points (3, N);
     ``sigma``: the tags' accuracy (m, 1σ) horizontally and vertically; ``takeoff``: the take-off
-    height, if known; ``attitude_tagged``: the photos whose tags carry an attitude."""
+    height, if known. A block turned against the GPS positions shows as cameras far from them;
+    attitude tags that disagree with a block the positions hold are the tags' fault (a compass
+    error), not the block's."""
     sigma_h, sigma_v = sigma
     n, points = len(adjusted), xyz.shape[1]
     if n < 3:
@@ -63,9 +63,6 @@ def distrust(adjusted: list[Frame], tagged: dict[str, Frame], xyz: np.ndarray, s
     up = float(np.sqrt(np.mean((adj - tag)[:, 2] ** 2)))
     if up > max(3 * sigma_v, 5.0):
         return f"its cameras lie {up:.1f} m (RMS) above or below their tagged heights"
-    turned = [_angle_deg(f.pose.R_wc, tagged[f.name].pose.R_wc) for f in adjusted if f.name in attitude_tagged]
-    if turned and np.median(turned) > MAX_ATTITUDE_DEG:
-        return f"its camera attitudes differ from the tags' by {np.median(turned):.0f}° (median)"
     return None
 
 
@@ -114,8 +111,3 @@ def lost_pieces(unregistered: list[Frame], registered: list[Frame], ground: floa
         if not inside.any():
             lost.append(frame)
     return lost
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle of the rotation between two rotation matrices (3, 3), degrees."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1.0, 1.0))))

@@ -82,12 +82,12 @@ def resave(path: Path, image: Image.Image | None = None, **changes) -> None:
     image.save(path, exif=exif, xmp=xmp, quality=95)
 
 
-def turned(orientation: int) -> Callable[[Path], None]:
-    """Store SIM_0003 turned a quarter, with the EXIF orientation that shows it upright again."""
+def turned(orientation: int, name: str = "SIM_0003.JPG") -> Callable[[Path], None]:
+    """Store the photo ``name`` turned a quarter, with the EXIF orientation that shows it upright."""
     transpose = {6: Image.Transpose.ROTATE_90, 8: Image.Transpose.ROTATE_270}[orientation]
 
     def make(folder: Path) -> None:
-        path = folder / "SIM_0003.JPG"
+        path = folder / name
         with Image.open(path) as src:
             stored = src.transpose(transpose)
         resave(path, stored, ifd0={0x0112: orientation})
@@ -245,6 +245,25 @@ def test_two_cameras_are_calibrated_each_on_its_own(small_survey, tmp_path):
     assert result.returncode == 0, result.stderr
     sfm = json.loads((tmp_path / "out" / "report.json").read_text())["stages"]["sfm"]
     assert sfm["cameras"] == 2 and sfm["registered"] == 8
+
+
+@pytest.mark.slow
+def test_photos_stored_turned_are_adjusted_as_the_upright_ones(small_survey, uninterrupted, tmp_path):
+    """Full mode with two photos stored turned (orientations 6 and 8): features, camera model and
+    orthophoto all see them upright, so they register where the upright photos did."""
+    photos = tmp_path / "photos"
+    shutil.copytree(small_survey / "images", photos)
+    turned(6, "SIM_0003.JPG")(photos)
+    turned(8, "SIM_0006.JPG")(photos)
+    result = aeromap("map", photos, "-o", tmp_path / "out", "--resolution", "0.1", "--quiet")
+    assert result.returncode == 0, result.stderr
+    sfm = json.loads((tmp_path / "out" / "report.json").read_text())["stages"]["sfm"]
+    assert sfm["registered"] == 8 and sfm["cameras"] == 1          # upright, they are the same camera
+    ours = {i["image"]: i for i in json.loads((tmp_path / "out" / "cameras.json").read_text())["images"]}
+    clean = {i["image"]: i for i in json.loads((uninterrupted["full"] / "cameras.json").read_text())["images"]}
+    for name in ("SIM_0003.JPG", "SIM_0006.JPG"):
+        assert (ours[name]["camera"]["width"], ours[name]["camera"]["height"]) == (800, 600)   # stored 600 × 800
+        assert np.linalg.norm(np.subtract(ours[name]["center"], clean[name]["center"])) < 0.1
 
 
 # ----------------------------------------------------------------------------- DEM and DSM
