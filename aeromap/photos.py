@@ -20,6 +20,7 @@ import html
 import logging
 import math
 import re
+import statistics
 import struct
 import warnings
 from collections.abc import Callable, Iterable, Mapping
@@ -28,7 +29,6 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from aeromap.camera import Camera
@@ -298,7 +298,7 @@ def far_from_the_others(photos: list[Photo]) -> tuple[list[Photo], list[Rejected
     distance on a sphere of 6371 km, east by the cosine of the latitude."""
     if len(photos) < 3:
         return photos, []
-    lat0, lon0 = np.median([p.lat for p in photos]), np.median([p.lon for p in photos])
+    lat0, lon0 = statistics.median(p.lat for p in photos), statistics.median(p.lon for p in photos)
     near, far = [], []
     for p in photos:
         east = math.radians(p.lon - lon0) * math.cos(math.radians(lat0))

@@ -317,8 +317,8 @@ def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames
     """The ``terrain`` stage: the DEM, the DTM fitted under ``points``, or a level plane; writes
     ``dtm.tif``. Returns the terrain, the mosaic's grid and the photos' GSD."""
     fitted = config.dem is None and points is not None
+    plane = config.ground_height if config.ground_height is not None else takeoff
     if project.finished("terrain", inputs):        # a DEM or plane is read again as it was, not from dtm.tif
-        plane = config.ground_height if config.ground_height is not None else takeoff
         terrain = Terrain.from_dem(project.dtm, crs) if fitted else load_terrain(config, crs, frames, plane, takeoff)
         return (terrain, *output_grid(frames, terrain, config.resolution))
     with project.stage("terrain", inputs) as info:
@@ -329,7 +329,6 @@ def _terrain(project: Project, inputs: dict, config: MapConfig, crs: CRS, frames
             terrain = Terrain.from_dem(project.dtm, crs)   # as a resumed run reads it: the same mosaic
             grid, gsd = output_grid(frames, terrain, config.resolution)
         else:
-            plane = config.ground_height if config.ground_height is not None else takeoff
             terrain = load_terrain(config, crs, frames, plane, takeoff)
             grid, gsd = output_grid(frames, terrain, config.resolution)
             dtm_grid = Grid.covering(crs, grid.bounds, max(10 * grid.res, 0.5))
