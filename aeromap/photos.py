@@ -224,11 +224,10 @@ def scan(
 ) -> Scan:
     """Read every JPEG/TIFF photo in ``folder`` (not recursive, sorted by name).
 
-    Files that cannot be read, photos without a position when ``require_gps``, files in other
-    image formats (PNG, DNG …) and repeats of the same file are returned as :class:`Rejected`
-    and logged one line per reason (:func:`summarise_rejected`); other files are ignored. A time
-    far from the others' is dropped (:func:`_forget_implausible_times`). ``progress(i, n)`` is
-    called after each photo.
+    Files that cannot be read, photos without a position when ``require_gps`` and files in other
+    image formats (PNG, DNG …) are returned as :class:`Rejected` and logged one line per reason
+    (:func:`summarise_rejected`); other files are ignored. ``progress(i, n)`` is called after
+    each photo.
     Raises :class:`InputError` when ``folder`` is not a folder or holds no JPEG or TIFF photos.
     """
     folder = Path(folder)
@@ -248,11 +247,17 @@ def scan(
         _scan_one(path, require_gps, result)
         if progress is not None:
             progress(i, len(photo_files))
-    result.photos, copies = _drop_copies(result.photos)
-    result.rejected += copies
-    result.photos = _forget_implausible_times(result.photos)
     summarise_rejected(result.rejected, len(files), folder)
     return result
+
+
+def one_survey(found: Scan, folder: Path) -> Scan:
+    """The photos of :func:`scan` fit to be mapped as one survey: repeats of the same file and
+    photos far from the others rejected (said one line per reason), implausible times forgotten."""
+    photos, copies = _drop_copies(found.photos)
+    photos, far = far_from_the_others(photos)
+    summarise_rejected(copies + far, len(found.photos) + len(found.rejected), folder)
+    return Scan(_forget_implausible_times(photos), [*found.rejected, *copies, *far])
 
 
 def _in_subfolders(folder: Path) -> str:

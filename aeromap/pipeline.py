@@ -32,7 +32,7 @@ from aeromap.frame import Frame, footprint, median_gsd, seen_frames
 from aeromap.geodesy import crs_name, site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
 from aeromap.ortho import orthomosaic
-from aeromap.photos import Photo, Rejected, far_from_the_others, scan, summarise_rejected
+from aeromap.photos import Photo, Rejected, one_survey, scan
 from aeromap.poses import frames_from_file, frames_from_tags, takeoff_height
 from aeromap.project import Project, digest, file_signature
 from aeromap.rasters import Grid, write_heights
@@ -173,10 +173,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
 
     with project.stage("photos") as info:
-        found = scan(photos_dir, require_gps=True, progress=tick("photos"))
-        found.photos, far = far_from_the_others(found.photos)
-        summarise_rejected(far, len(found.photos) + len(found.rejected) + len(far), Path(photos_dir))
-        found.rejected += far
+        found = one_survey(scan(photos_dir, require_gps=True, progress=tick("photos")), Path(photos_dir))
         rejected = list(found.rejected)
         info.update(read=len(found.photos), rejected=len(rejected))
         if not found.photos:
