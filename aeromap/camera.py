@@ -107,7 +107,7 @@ class Pose:
 
 @dataclass(frozen=True)
 class Camera:
-    """Interior orientation in pixels of the photo as stored (docs/coordinates.md)."""
+    """Interior orientation in pixels of the photo as decoded: EXIF orientation applied (docs/coordinates.md)."""
 
     width: int
     height: int

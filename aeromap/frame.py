@@ -1,6 +1,6 @@
 """A photo placed in the world, and its geometry: where it looks and what it sees.
 
-A :class:`Frame` is a photo file with its camera (pixels as stored) and pose (``R_wc``, ``C`` in
+A :class:`Frame` is a photo file with its camera (pixels as decoded) and pose (``R_wc``, ``C`` in
 the site CRS; docs/coordinates.md). The numba kernels here project the terrain under any grid of
 world points into a photo (``map_x``, ``map_y`` photo pixels and the off-nadir score, for
 ``cv2.remap``); :func:`footprint` and :func:`seen_bounds` bound the ground a photo covers, and

@@ -523,7 +523,7 @@ def _observations(rec: pycolmap.Reconstruction) -> Iterable[tuple[pycolmap.Image
 
 
 def _residuals(rec: pycolmap.Reconstruction) -> np.ndarray:
-    """Reprojection errors of every observation (pixels of the photos as stored), through
+    """Reprojection errors of every observation (pixels of the photos as decoded, EXIF orientation applied), through
     aeromap's camera model, so the conversion from COLMAP is checked too."""
     cameras = {cid: to_camera(cam) for cid, cam in rec.cameras.items()}
     errors = []
