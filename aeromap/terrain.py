@@ -54,6 +54,8 @@ class Terrain:
                 warnings.simplefilter("ignore", NotGeoreferencedWarning)     # said below, in one line
                 src = rasterio.open(path)
             with src:
+                if src.count >= 3 and src.dtypes[0] == "uint8":
+                    raise InputError(f"{path}: an image of {src.count} bands, not a DEM (heights are one band)")
                 if src.crs is None:
                     raise GeoError(f"{path}: the DEM has no CRS: assign the one its coordinates are in "
                                    f"({_assign_hint(path, crs)})")

@@ -311,6 +311,13 @@ def test_dem_fault(name, line, tiny, tmp_path):
     assert not (tmp_path / "out" / "orthophoto.tif").exists()
 
 
+def test_an_orthophoto_given_as_the_dem_is_named(tiny, tiny_map, tmp_path):
+    result = aeromap("map", tiny / "images", "-o", tmp_path / "out", "--mode", "quick", "--quiet",
+                     "--dem", tiny_map / "orthophoto.tif")
+    assert result.returncode == 1
+    the_line(result.stderr, r"^Error: .*orthophoto\.tif: an image of 4 bands, not a DEM")
+
+
 def test_a_dsm_in_feet_is_told_apart_too(tiny, tmp_path):
     dsm = dem_variant(tiny, tmp_path, "in feet")
     result = aeromap("map", tiny / "images", "-o", tmp_path / "out", "--mode", "true", "--dsm", dsm, "--quiet")
