@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+import psutil
 
 from aeromap.errors import AeromapError, OutputError
 
@@ -61,6 +64,22 @@ def full_disk_named(path: str | os.PathLike) -> Iterator[None]:
         raise
 
 
+def remove_stale_temporaries(*folders: str | os.PathLike) -> int:
+    """Delete the :func:`temporary_path` files in ``folders`` (not below) left by processes that
+    are gone (killed mid-write); returns how many."""
+    removed = 0
+    for path in (p for folder in folders for p in Path(folder).glob(".*")):
+        match = _TEMPORARY.search(path.name)
+        if match and path.is_file() and not psutil.pid_exists(int(match["kept"] or match["part"])):
+            path.unlink(missing_ok=True)
+            removed += 1
+    return removed
+
+
+#: The names :func:`temporary_path` gives, with the writing process's id.
+_TEMPORARY = re.compile(r"\.(?:tmp-(?P<kept>\d+)-[0-9a-f]{8}(?:\.\w+)?|(?P<part>\d+)-[0-9a-f]{8}\.part)$")
+
+
 def make_folder(folder: str | os.PathLike) -> None:
     """Make ``folder`` and its parents; :class:`OutputError` if a file is in the way."""
     folder = Path(folder)
@@ -79,7 +98,8 @@ def disk_full(exc: BaseException, folder: Path) -> bool:
         seen.add(id(exc))
         chain.append(exc)
         exc = exc.__cause__ or exc.__context__
-    if any(getattr(e, "errno", None) == errno.ENOSPC or "no space left" in str(e).lower() for e in chain):
+    if any(getattr(e, "errno", None) == errno.ENOSPC or "no space left" in str(e).lower()
+           or "disk is full" in str(e).lower() for e in chain):        # SQLite's words (the COLMAP database)
         return True
     if not any(isinstance(e, OSError) or type(e).__module__.startswith("rasterio") for e in chain):
         return False

@@ -252,12 +252,25 @@ def scan(
 
 
 def one_survey(found: Scan, folder: Path) -> Scan:
-    """The photos of :func:`scan` fit to be mapped as one survey: repeats of the same file and
-    photos far from the others rejected (said one line per reason), implausible times forgotten."""
+    """The photos of :func:`scan` fit to be mapped as one survey: repeats of the same file,
+    photos far from the others and photos of the other kind (thermal among RGB, or RGB among
+    thermal) rejected, said one line per reason; implausible times forgotten."""
     photos, copies = _drop_copies(found.photos)
     photos, far = far_from_the_others(photos)
-    summarise_rejected(copies + far, len(found.photos) + len(found.rejected), folder)
-    return Scan(_forget_implausible_times(photos), [*found.rejected, *copies, *far])
+    photos, other_kind = _one_kind(photos)
+    summarise_rejected(copies + far + other_kind, len(found.photos) + len(found.rejected), folder)
+    return Scan(_forget_implausible_times(photos), [*found.rejected, *copies, *far, *other_kind])
+
+
+def _one_kind(photos: list[Photo]) -> tuple[list[Photo], list[Rejected]]:
+    """The photos of the kind most of them are (thermal or RGB), and the others rejected: a
+    thermal camera's frames (DJI's ``_T``) in the mosaic of the visible one would spoil it."""
+    thermal = sum(p.thermal for p in photos)
+    keep_thermal = thermal > len(photos) - thermal
+    kind, other = ("thermal", "RGB") if keep_thermal else ("RGB", "thermal")
+    reason = f"a {other} photo among {kind} ones: map them apart (aeromap sort puts them in rgb/ and thermal/)"
+    return ([p for p in photos if p.thermal == keep_thermal],
+            [Rejected(p.name, reason) for p in photos if p.thermal != keep_thermal])
 
 
 def _in_subfolders(folder: Path) -> str:

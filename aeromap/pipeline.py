@@ -27,7 +27,7 @@ from aeromap.camera import load_cameras, save_cameras
 from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError, Interrupted, OutputError, ReconstructionError
 from aeromap.execute import Executor, SerialExecutor, make_executor
-from aeromap.files import atomic_path
+from aeromap.files import atomic_path, disk_full
 from aeromap.frame import Frame, footprint, median_gsd, seen_frames
 from aeromap.geodesy import crs_name, site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
@@ -136,6 +136,11 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
     except AeromapError as exc:
         _record_failure(project, str(exc))
         raise
+    except Exception as exc:                # a full disk where no artefact is written (the COLMAP database)
+        if not disk_full(exc, project.root):
+            raise
+        raise OutputError(_record_failure(project, f"{project.root}: no space left on the device ({exc})",
+                                          "free some space and run the same command with --resume")) from exc
 
 
 def check_output_folder(photos_dir, out) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import psutil
 
-from aeromap.files import atomic_path, make_folder
+from aeromap.files import atomic_path, make_folder, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,8 @@ class Project:
     def __init__(self, root: str | os.PathLike, resume: bool = False):
         self.root = Path(root)
         make_folder(self.root)
+        if removed := remove_stale_temporaries(self.root, self.stage_dir, self.sfm_dir):
+            log.info("removed %d half-written files of an earlier run that was stopped", removed)
         self.stages: dict[str, dict] = {}
         self.current: str | None = None     # the stage running now
         if resume:

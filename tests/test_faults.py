@@ -127,6 +127,12 @@ def huge(folder: Path) -> None:
     resave(folder / "SIM_0005.JPG", big)
 
 
+def grey(folder: Path) -> None:
+    """SIM_0002 as one band, as a thermal camera's frame is."""
+    with Image.open(folder / "SIM_0002.JPG") as src:
+        resave(folder / "SIM_0002.JPG", src.convert("L"))
+
+
 def renamed(folder: Path) -> None:
     (folder / "SIM_0002.JPG").rename(folder / "Prise de vue été 2.JPG")
     (folder / "SIM_0003.JPG").rename(folder / "航拍 3.JPG")
@@ -166,6 +172,8 @@ PHOTO_FAULTS = [
     Fault("a clock 20 years off", lambda f: resave(f / "SIM_0003.JPG", exif={0x9003: "2006:06:01 10:00:00"}),
           line=r"SIM_0003\.JPG: taken 2006-06-01.*20\.0 years.*clock was not set", used=6),
     Fault("a 100 MP photo", huge, used=6),
+    Fault("a thermal frame among the RGB photos", grey,
+          line=r"SIM_0002\.JPG: rejected: a thermal photo among RGB ones: map them apart", used=5),
     Fault("names with spaces and non-ASCII letters", renamed, used=6),
     Fault("most photos without GPS", strip_gps(*(f"SIM_000{i}.JPG" for i in range(1, 6))),
           line=r"5 of 6 rejected: no GPS position.*SIM_0001\.JPG, SIM_0002\.JPG, SIM_0003\.JPG and 2 more.*geotag",
@@ -456,6 +464,20 @@ def test_a_file_that_cannot_be_written_is_named(name, code, cause, tiny, tiny_ma
     np.testing.assert_array_equal(ortho_pixels(tmp_path / "out"), ortho_pixels(tiny_map))
 
 
+def test_a_full_disk_under_the_colmap_database_is_named(tiny, tmp_path, monkeypatch):
+    """SQLite's "database or disk is full" from the sfm stage (by injection): the same one line."""
+    import aeromap.pipeline
+
+    def full(*args, **kwargs):
+        raise RuntimeError("SQLite error: database or disk is full")
+
+    monkeypatch.setattr(aeromap.pipeline, "reconstruct", full)
+    result = CliRunner().invoke(main, ["map", str(tiny / "images"), "-o", str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 1
+    the_line(result.stderr, r"^Error: .*out: no space left on the device \(SQLite error: database or disk is "
+                            r"full\); kept: the stages photos, poses .*--resume")
+
+
 def test_photos_in_subfolders_are_pointed_to(tiny, tmp_path):
     shutil.copytree(tiny / "images", tmp_path / "card" / "DCIM")
     result = aeromap("map", tmp_path / "card", "-o", tmp_path / "out", "--mode", "quick", "--quiet")
@@ -532,6 +554,7 @@ def test_sigkill_then_resume_gives_the_same_map(mode, stage, small_survey, unint
                       "--resume")
     assert resumed.returncode == 0, resumed.stderr
     np.testing.assert_array_equal(ortho_pixels(out), ortho_pixels(uninterrupted[mode]))
+    assert not [p for p in out.rglob(".*") if ".tmp-" in p.name], "half-written files of the killed run are left"
 
 
 @pytest.mark.slow
