@@ -263,6 +263,9 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
 @click.option("--dsm", type=click.Path(path_type=Path),
               help="Surface heights for --mode true (GeoTIFF, any CRS; default: matched from the photos).")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
+@click.option("--takeoff-height", type=float,
+              help="The take-off point's height, m, in the DEM's datum: the cameras fly at it + their relative "
+                   "altitude (default: GPS altitude − relative altitude, often tens of metres off on DJI drones).")
 @click.option("--cameras", type=click.Path(path_type=Path),
               help="Poses and cameras from a cameras.json, or ODM/OpenSfM's reconstruction.json.")
 @click.option("--resume", is_flag=True, help="Keep the stages a previous run into OUT finished.")
@@ -272,8 +275,8 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
                                           "(default: a local pool on all cores).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @friendly_errors
-def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, ground_height, cameras,
-                resume: bool, scheduler, workers, quiet: bool) -> None:
+def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, ground_height, takeoff_height,
+                cameras, resume: bool, scheduler, workers, quiet: bool) -> None:
     """Map the photos in PHOTOS_DIR into an orthophoto in OUT.
 
     \b
@@ -289,7 +292,7 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, gr
     if workers is not None and scheduler is None:
         scheduler = "dask"
     config = MapConfig(mode=Mode(mode), resolution=resolution, dem=dem, dsm=dsm, ground_height=ground_height,
-                       cameras=cameras, resume=resume, scheduler=scheduler, workers=workers)
+                       takeoff_height=takeoff_height, cameras=cameras, resume=resume, scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)

@@ -70,6 +70,7 @@ class MapConfig:
     dem: Path | None = None             # terrain heights (any CRS); default: a level plane
     dsm: Path | None = None             # surface heights for true mode (any CRS); default: matched
     ground_height: float | None = None  # that plane's height, for photos without relative altitude
+    takeoff_height: float | None = None  # the take-off point's height (m) instead of GPS − relative altitude
     cameras: Path | None = None         # poses and cameras from a cameras.json instead of the tags
     feather_px: float = 12.0            # width of the blend across seams, output pixels (quick mode)
     block: int = 1024                   # output window size, pixels (bounds memory)
@@ -90,8 +91,9 @@ class MapConfig:
             raise InputError("--dsm is for --mode true (an ordinary orthophoto over a DSM leaves ghosts)")
         if self.resolution is not None and not 0 < self.resolution < np.inf:
             raise InputError(f"--resolution must be positive, got {self.resolution}")
-        if self.ground_height is not None and not np.isfinite(self.ground_height):
-            raise InputError(f"--ground-height must be a number of metres, got {self.ground_height}")
+        for option, value in (("--ground-height", self.ground_height), ("--takeoff-height", self.takeoff_height)):
+            if value is not None and not np.isfinite(value):
+                raise InputError(f"{option} must be a number of metres, got {value}")
 
 
 # ---------------------------------------------------------------------------------- terrain
@@ -185,7 +187,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
             raise InputError(f"{photos_dir}: none of the photos has a GPS position")
 
     with project.stage("poses") as info:
-        takeoff = takeoff_height(found.photos)
+        takeoff = config.takeoff_height if config.takeoff_height is not None else takeoff_height(found.photos)
         if config.cameras is not None:
             crs, frames = frames_from_file(found.photos, Path(config.cameras), rejected)
         else:
@@ -248,7 +250,7 @@ def stage_inputs(config: MapConfig, photos: list[Photo]) -> dict[str, dict]:
     change re-runs every stage from the first one it affects (:meth:`Project.finished`)."""
     stats = sorted((p.name, (st := p.path.stat()).st_size, st.st_mtime_ns) for p in photos)
     poses = {"photos": {"count": len(photos), "digest": digest({"photos": stats})},
-             "cameras": file_signature(config.cameras)}
+             "cameras": file_signature(config.cameras), "takeoff_height": config.takeoff_height}
     adjusted = config.mode is not Mode.QUICK and config.cameras is None
     sfm = {"after": digest(poses), "sfm": asdict(config.sfm)}
     terrain = {"after": digest(sfm if adjusted else poses), "dem": file_signature(config.dem),

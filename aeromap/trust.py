@@ -95,7 +95,8 @@ def check_dem(dem: Terrain, frames: list[Frame], takeoff: float | None, path) ->
     if camera_z > FOOT * dem_z and (takeoff is None or heights_agree(camera_z, FOOT * dem_z, takeoff)):
         raise InputError(f"{path}: {hint}: its heights look like feet (× {FOOT} they agree): convert them to metres")
     raise InputError(f"{path}: {hint}: on another vertical datum (ellipsoid against geoid) or wrong? "
-                     "Shift it to the photos' datum")
+                     "Shift it to the photos' datum, or, if the DEM is right and the photos' GPS altitudes are not, "
+                     "give the take-off point's height on it with --takeoff-height")
 
 
 def lost_pieces(unregistered: list[Frame], registered: list[Frame], ground: float) -> list[Frame]:

@@ -78,6 +78,7 @@ CASES = [
     ("map {photos} -o {out}/map --resolution nan", "--resolution"),
     ("map {photos} -o {out}/map --mode quick --quiet --resolution 0.0001", "--resolution"),
     ("map {photos} -o {out}/map --ground-height inf", "--ground-height"),
+    ("map {photos} -o {out}/map --takeoff-height nan", "--takeoff-height"),
     ("map {photos} -o {out}/map --mode bogus", "--mode"),
     ("map {photos} -o {out}/map --dem {nope}", "nope"),
     ("map {photos} -o {out}/map --cameras {empty}", "empty"),

@@ -319,6 +319,22 @@ def test_dem_fault(name, line, tiny, tmp_path):
     assert not (tmp_path / "out" / "orthophoto.tif").exists()
 
 
+def test_a_right_dem_under_wrong_gps_altitudes_maps_with_the_takeoff_height(tiny, tmp_path):
+    """The DEM is right, the photos' GPS altitudes 48 m off (DJI's geoid mix-up, here the DEM
+    shifted instead): with the take-off point's height on the DEM, the same map as over a DEM on
+    the photos' datum."""
+    from aeromap.photos import scan
+    from aeromap.poses import takeoff_height
+
+    takeoff = takeoff_height(scan(tiny / "images").photos)
+    shifted, right = dem_variant(tiny, tmp_path, "on the ellipsoid"), tiny / "truth" / "dtm.tif"
+    for dem, out, options in ((shifted, "shifted", ["--takeoff-height", takeoff + 48.0]), (right, "right", [])):
+        result = aeromap("map", tiny / "images", "-o", tmp_path / out, "--mode", "quick", "--quiet", "--dem", dem,
+                         *options)
+        assert result.returncode == 0, result.stderr
+    np.testing.assert_array_equal(ortho_pixels(tmp_path / "shifted"), ortho_pixels(tmp_path / "right"))
+
+
 def test_an_orthophoto_given_as_the_dem_is_named(tiny, tiny_map, tmp_path):
     result = aeromap("map", tiny / "images", "-o", tmp_path / "out", "--mode", "quick", "--quiet",
                      "--dem", tiny_map / "orthophoto.tif")
