@@ -41,6 +41,7 @@ starts without re-importing numpy, numba, OpenCV and GDAL. numba kernels compile
 from __future__ import annotations
 
 import abc
+import contextlib
 import enum
 import itertools
 import multiprocessing
@@ -48,6 +49,7 @@ import os
 import re
 import signal
 import sys
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from concurrent.futures import ProcessPoolExecutor
@@ -234,6 +236,31 @@ class ProcessExecutor(Executor):
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+@contextlib.contextmanager
+def _ctrl_c_left_to_this_process() -> Iterator[None]:
+    """Start processes that ignore Ctrl-C (the ignoring is inherited): the terminal sends SIGINT
+    to every process of the group, and only this one should answer it, closing the others."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging = os.environ.get(_QUIET_WORKERS[0])
+    os.environ[_QUIET_WORKERS[0]] = _QUIET_WORKERS[1]
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+        if logging is None:
+            os.environ.pop(_QUIET_WORKERS[0])
+        else:
+            os.environ[_QUIET_WORKERS[0]] = logging
+
+
+#: Dask's own logging in the processes of our LocalCluster: their errors come back with the
+#: tasks, and their warnings as the cluster closes on Ctrl-C (tasks cancelled) are noise.
+_QUIET_WORKERS = ("DASK_LOGGING__DISTRIBUTED", "error")
+
+
 class DaskExecutor(Executor):
     """Tasks on Dask distributed workers: those of the scheduler at ``address``, or of a
     ``LocalCluster`` of ``workers`` processes that this executor starts and, on :meth:`close`,
@@ -254,10 +281,11 @@ class DaskExecutor(Executor):
             if n < 1:
                 raise InputError(f"workers must be at least 1, not {workers}")
             # no dashboard; its HTTP server (health, metrics) on a free port, not a taken 8787
-            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                         dashboard_address=None,
-                                         scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                                         env=_thread_env(max(1, (os.cpu_count() or 1) // n)))
+            with _ctrl_c_left_to_this_process():
+                self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                             dashboard_address=None,
+                                             scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                             env=_thread_env(max(1, (os.cpu_count() or 1) // n)))
             self._client = Client(self._cluster, set_as_default=False)
             return
         if workers is not None:

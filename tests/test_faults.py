@@ -574,9 +574,10 @@ def test_sigkill_then_resume_gives_the_same_map(mode, stage, small_survey, unint
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_within_seconds_says_where_and_exits_130(small_survey, uninterrupted, tmp_path):
+@pytest.mark.parametrize("workers", [[], ["--workers", "2"]], ids=["local pool", "dask cluster"])
+def test_ctrl_c_stops_within_seconds_says_where_and_exits_130(workers, small_survey, uninterrupted, tmp_path):
     out = tmp_path / "out"
-    proc = start_map(small_survey / "images", out)
+    proc = start_map(small_survey / "images", out, *workers)
     assert wait_for_stage(proc, "sfm")
     time.sleep(1.0)
     os.killpg(proc.pid, signal.SIGINT)                 # as the terminal sends it: to the whole group
