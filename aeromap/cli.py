@@ -127,6 +127,8 @@ def main(verbose: bool) -> None:
         import pycolmap
 
         pycolmap.logging.minloglevel = pycolmap.logging.Level.ERROR.value   # aeromap reports the figures
+        # a Dask cluster's failures come back as the tasks' errors; its chatter as it closes (Ctrl-C) is noise
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)
 
 
 @main.command()

@@ -522,10 +522,10 @@ def test_an_unforeseen_error_is_one_line_too(tiny, tmp_path, monkeypatch):
 # ----------------------------------------------------------------------------- interruptions
 
 
-def start_map(images: Path, out: Path, *options: str) -> subprocess.Popen:
-    """``aeromap -v map`` in its own process group, logging each stage as it starts."""
-    return subprocess.Popen([*CLI, "-v", "map", str(images), "-o", str(out), "--resolution", "0.1", "--quiet",
-                             *options], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+def start_map(images: Path, out: Path, *options: str, verbose: bool = True) -> subprocess.Popen:
+    """``aeromap [-v] map`` in its own process group; with ``verbose``, logging each stage as it starts."""
+    return subprocess.Popen([*CLI, *(["-v"] if verbose else []), "map", str(images), "-o", str(out), "--resolution",
+                             "0.1", "--quiet", *options], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
 
 
@@ -577,8 +577,10 @@ def test_sigkill_then_resume_gives_the_same_map(mode, stage, small_survey, unint
 @pytest.mark.parametrize("workers", [[], ["--workers", "2"]], ids=["local pool", "dask cluster"])
 def test_ctrl_c_stops_within_seconds_says_where_and_exits_130(workers, small_survey, uninterrupted, tmp_path):
     out = tmp_path / "out"
-    proc = start_map(small_survey / "images", out, *workers)
-    assert wait_for_stage(proc, "sfm")
+    proc = start_map(small_survey / "images", out, *workers, verbose=False)    # as a user runs it: no -v
+    deadline = time.time() + 300
+    while not (out / "stages" / "poses.json").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)                               # the sfm stage starts as the poses' report is written
     time.sleep(1.0)
     os.killpg(proc.pid, signal.SIGINT)                 # as the terminal sends it: to the whole group
     stopped = time.time()
