@@ -10,6 +10,7 @@ import contextlib
 import functools
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -127,8 +128,9 @@ def main(verbose: bool) -> None:
         import pycolmap
 
         pycolmap.logging.minloglevel = pycolmap.logging.Level.ERROR.value   # aeromap reports the figures
-        # a Dask cluster's failures come back as the tasks' errors; its chatter as it closes (Ctrl-C) is noise
-        logging.getLogger("distributed").setLevel(logging.CRITICAL)
+        # Dask's failures come back as the tasks' errors; its chatter (and its complaints as a cluster
+        # closes on Ctrl-C) is noise. Read as distributed is imported, here and in the cluster's processes.
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "critical")
 
 
 @main.command()

@@ -244,21 +244,10 @@ def _ctrl_c_left_to_this_process() -> Iterator[None]:
         yield
         return
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    logging = os.environ.get(_QUIET_WORKERS[0])
-    os.environ[_QUIET_WORKERS[0]] = _QUIET_WORKERS[1]
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, before)
-        if logging is None:
-            os.environ.pop(_QUIET_WORKERS[0])
-        else:
-            os.environ[_QUIET_WORKERS[0]] = logging
-
-
-#: Dask's own logging in the processes of our LocalCluster: their errors come back with the
-#: tasks, and their warnings as the cluster closes on Ctrl-C (tasks cancelled) are noise.
-_QUIET_WORKERS = ("DASK_LOGGING__DISTRIBUTED", "error")
 
 
 class DaskExecutor(Executor):
