@@ -146,10 +146,9 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
 
 
 def check_output_folder(photos_dir, out) -> None:
-    """Refuse an output folder that is a file or the photo folder itself (its outputs would be
-    taken for photos); a folder inside the photo folder is fine (photos are not looked for there)."""
-    if Path(out).exists() and not Path(out).is_dir():
-        raise OutputError(f"{out}: is a file, not a folder: give another output folder")
+    """Refuse the photo folder itself as the output folder (its outputs would be taken for
+    photos); a folder inside it is fine (photos are not looked for there). An output folder that
+    is a file is refused as the :class:`Project` makes it (:func:`~aeromap.files.make_folder`)."""
     if Path(photos_dir).is_dir() and Path(out).resolve() == Path(photos_dir).resolve():
         raise InputError(f"{out}: is the photo folder; give another output folder (a subfolder will do)")
 

@@ -308,4 +308,5 @@ def _tiles_under(folder, zoom: int, grid: Grid, ext: str) -> tuple[np.ndarray, A
                 found = True
     if not found:
         return None
-    return rgba, Affine(size / TILE, 0.0, x0 * size - EQUATOR / 2, 0.0, -size / TILE, EQUATOR / 2 - y0 * size)
+    corner = WEB_MERCATOR.xy_bounds(morecantile.Tile(x0, y0, zoom))
+    return rgba, Affine(size / TILE, 0.0, corner.left, 0.0, -size / TILE, corner.top)
