@@ -266,6 +266,7 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
 @click.option("--dem", type=click.Path(path_type=Path), help="Terrain heights (GeoTIFF, any CRS).")
 @click.option("--dsm", type=click.Path(path_type=Path),
               help="Surface heights for --mode true (GeoTIFF, any CRS; default: matched from the photos).")
+@click.option("--write-dsm", is_flag=True, help="Full mode: also match a DSM from the photos and write dsm.tif.")
 @click.option("--ground-height", type=float, help="Height of a level ground plane, m (default: take-off).")
 @click.option("--takeoff-height", type=float,
               help="The take-off point's height, m, in the DEM's datum: the cameras fly at it + their relative "
@@ -279,8 +280,8 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
                                           "(default: a local pool on all cores).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @friendly_errors
-def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, ground_height, takeoff_height,
-                cameras, resume: bool, scheduler, workers, quiet: bool) -> None:
+def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, write_dsm: bool, ground_height,
+                takeoff_height, cameras, resume: bool, scheduler, workers, quiet: bool) -> None:
     """Map the photos in PHOTOS_DIR into an orthophoto in OUT.
 
     \b
@@ -295,8 +296,9 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, gr
 
     if workers is not None and scheduler is None:
         scheduler = "dask"
-    config = MapConfig(mode=Mode(mode), resolution=resolution, dem=dem, dsm=dsm, ground_height=ground_height,
-                       takeoff_height=takeoff_height, cameras=cameras, resume=resume, scheduler=scheduler, workers=workers)
+    config = MapConfig(mode=Mode(mode), resolution=resolution, dem=dem, dsm=dsm, write_dsm=write_dsm,
+                       ground_height=ground_height, takeoff_height=takeoff_height, cameras=cameras, resume=resume,
+                       scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)
@@ -545,6 +547,50 @@ def live(watch_dir: Path, out: Path, dem, ground_height, zoom, refine: bool, idl
         click.echo(f"{mapped} photos mapped; viewer: {out / 'index.html'}; orthophoto: {path}")
     else:
         click.echo("no photo mapped yet")
+
+
+def _default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
+    return Path(base) / "aeromap" / "serve"
+
+
+@main.command()
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on (0.0.0.0: every network).")
+@click.option("--port", default=3000, show_default=True, help="Port (NodeODM's default).")
+@click.option("--data", type=click.Path(path_type=Path), help="Folder of the tasks and their database "
+                                                             "[default: ~/.local/share/aeromap/serve].")
+@click.option("--token", help="Refuse every call without ?token=TOKEN.")
+@click.option("--max-images", type=click.IntRange(min=1), help="The most photos a task may have.")
+@click.option("--parallel", type=click.IntRange(min=1), default=1, show_default=True, help="Tasks run at once.")
+@click.option("--scheduler", help="Where each task's per-photo work runs (as aeromap map --scheduler).")
+@click.option("--expire-hours", type=float, default=48.0, show_default=True,
+              help="Finished tasks are removed after this many hours.")
+@click.option("--max-upload-mb", type=click.IntRange(min=1), default=1024, show_default=True,
+              help="The largest file an upload may bring.")
+@click.option("--max-task-gb", type=float, default=200.0, show_default=True, help="The most a task's uploads may hold.")
+@friendly_errors
+def serve(host: str, port: int, data: Path | None, token, max_images, parallel: int, scheduler, expire_hours: float,
+          max_upload_mb: int, max_task_gb: float) -> None:
+    """A processing node: NodeODM's API for WebODM, PyODM and ClusterODM, and a web app at /.
+
+    \b
+    In WebODM: Processing Nodes → Add New, hostname = this machine as WebODM's
+    server reaches it (with --host 0.0.0.0; from WebODM's Docker, often
+    host.docker.internal or 172.17.0.1), port = --port, token = --token.
+    PyODM:     Node("127.0.0.1", 3000).create_task(photos, {"fast-orthophoto": True})
+    Web app:   http://127.0.0.1:3000/   (with --token: /?token=TOKEN)
+    Tasks resume after a restart; finished ones expire after --expire-hours.
+    """
+    import uvicorn
+
+    from aeromap.serve.api import ServeConfig, create_app
+    from aeromap.serve.uploads import Limits
+
+    limits = Limits(max_file=max_upload_mb << 20, max_task=int(max_task_gb * 2**30))
+    config = ServeConfig(data=data or _default_data_dir(), token=token, max_images=max_images, parallel=parallel,
+                         scheduler=scheduler, expire_hours=expire_hours, limits=limits)
+    click.echo(f"aeromap node on http://{host}:{port}/  (tasks in {config.data})")
+    uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
 
 
 @main.command()

@@ -78,6 +78,7 @@ class MapConfig:
     sfm: SfmConfig = SfmConfig()        # tie points and adjustment (full mode)
     blend: BlendConfig = BlendConfig()  # seamlines, gains and multiband blending (full mode)
     matching: DsmConfig = DsmConfig()   # the DSM from the photos (true mode without --dsm)
+    write_dsm: bool = False             # full mode: also match and write dsm.tif (the mosaic stays on the DTM)
     scheduler: str | None = None        # where per-photo work runs (see aeromap.execute)
     workers: int | None = None          # how many workers (default: all cores)
     resume: bool = False                # read back the stages a previous run finished
@@ -87,6 +88,8 @@ class MapConfig:
         for label, path in (("DEM", self.dem), ("DSM", self.dsm), ("cameras", self.cameras)):
             if path is not None and not Path(path).is_file():
                 raise InputError(f"{path}: {label} file not found")
+        if self.write_dsm and self.mode is Mode.QUICK:
+            raise InputError("--write-dsm needs full mode (quick mode matches no photos)")
         if self.dsm is not None and self.mode is not Mode.TRUE:
             raise InputError("--dsm is for --mode true (an ordinary orthophoto over a DSM leaves ghosts)")
         if self.resolution is not None and not 0 < self.resolution < np.inf:
@@ -209,6 +212,8 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     terrain, grid, gsd = _terrain(project, inputs["terrain"], config, crs, frames, points, takeoff)
     if config.mode is Mode.TRUE:
         terrain, grid = _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"), takeoff)
+    elif config.write_dsm and config.mode is Mode.FULL:
+        _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"), takeoff)
 
     if not project.finished("ortho", inputs["ortho"]):
         with project.stage("ortho", inputs["ortho"]) as info:

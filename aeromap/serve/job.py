@@ -1,0 +1,132 @@
+"""What runs in a task's own process: ``python -m aeromap.serve.job TASK_FOLDER``.
+
+It reads ``job.json`` (written by the runner), maps ``images/`` into ``map/`` with
+:func:`~aeromap.pipeline.run_map` (or detects changes between two finished tasks), tiles the
+result into ``web/`` with its viewer, and writes ``all.zip``. Its stdout and stderr are the
+task's console output; ``progress.json`` holds the stage being run, its counts and the task's
+percentage. Exit status 0 when the results are complete, 1 with an ``Error: …`` line otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from aeromap.errors import AeromapError
+from aeromap.files import atomic_path
+
+log = logging.getLogger("aeromap.serve.job")
+
+#: Each progress stage's share of a task, by kind of task. Stages that report no counts
+#: (poses, terrain) are passed on the way to the next one.
+SHARES = {
+    "full": {"photos": 2, "features": 15, "matching": 10, "mapping": 20, "ortho": 40, "tiles": 10, "zip": 3},
+    "full+dsm": {"photos": 2, "features": 12, "matching": 8, "mapping": 16, "dsm": 22, "ortho": 30, "tiles": 8,
+                 "zip": 2},
+    "quick": {"photos": 5, "ortho": 70, "tiles": 20, "zip": 5},
+    "true": {"photos": 2, "features": 10, "matching": 8, "mapping": 15, "dsm": 25, "ortho": 30, "tiles": 8, "zip": 2},
+    "change": {"change": 80, "tiles": 18, "zip": 2},
+}
+
+
+@dataclass
+class ProgressFile:
+    """A ``(stage, done, total)`` callback that keeps ``progress.json`` up to date (at most twice a
+    second) and prints a line as each stage starts, every tenth of it, and as it ends."""
+
+    path: Path
+    shares: dict[str, float]
+    stage: str = ""
+    began: float = 0.0
+    written: float = 0.0
+    tenth: int = -1
+    state: dict = field(default_factory=dict)
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        now = time.time()
+        if stage != self.stage:
+            self.stage, self.began, self.tenth = stage, now, -1
+        fraction = done / total if total else 1.0
+        order = list(self.shares)
+        before = sum(self.shares[s] for s in order[: order.index(stage)]) if stage in self.shares else 0
+        percent = 100 * (before + self.shares.get(stage, 0) * fraction) / sum(self.shares.values())
+        rate_eta = (now - self.began) * (1 - fraction) / fraction if 0 < fraction < 1 else 0.0
+        self.state = {"stage": stage, "done": done, "total": total, "percent": round(min(percent, 100), 1),
+                      "stage_eta_s": round(rate_eta, 1), "time": now}
+        tenth = int(10 * fraction)
+        if tenth != self.tenth:
+            self.tenth = tenth
+            print(f"[{stage}] {done}/{total}", flush=True)
+        if now - self.written > 0.5 or fraction >= 1:
+            self.written = now
+            self.write()
+
+    def write(self) -> None:
+        with atomic_path(self.path) as tmp:
+            tmp.write_text(json.dumps(self.state))
+
+
+def run_map_task(folder: Path, job: dict) -> None:
+    from aeromap.photos import scan
+    from aeromap.pipeline import Mode, run_map
+    from aeromap.serve.options import map_config
+    from aeromap.serve.results import write_all_zip
+    from aeromap.web.publish import publish
+
+    config = map_config(job["options"], job.get("scheduler"), job.get("resume", False))
+    values = {o["name"]: o["value"] for o in job["options"]}
+    kind = "full+dsm" if config.write_dsm else config.mode.value
+    progress = ProgressFile(folder / "progress.json", SHARES[kind])
+    gcp = sorted(p.name for p in (folder / "gcp").glob("*")) if (folder / "gcp").is_dir() else []
+    if gcp:
+        print(f"kept beside the photos: {', '.join(gcp)} (ground control is not used by this version)", flush=True)
+    report = run_map(folder / "images", folder / "map", config, progress)
+    print(f"orthophoto: {report['size_px'][1]} x {report['size_px'][0]} px at {report['resolution_m']:.3f} m, "
+          f"{report['crs']}; {report['photos_used']} of {report['photos_total']} photos used", flush=True)
+    publish(folder / "map" / "orthophoto.tif", folder / "web", dem=folder / "map" / "dtm.tif",
+            workers=config.workers, progress=lambda layer, i, n: progress("tiles", i, n) if layer == "ortho" else None)
+    progress("zip", 0, 1)
+    photos = scan(folder / "images").photos
+    write_all_zip(folder, photos, dtm=bool(values.get("dtm")),
+                  dsm=bool(values.get("dsm")) or config.mode is Mode.TRUE)
+    progress("zip", 1, 1)
+
+
+def run_change_task(folder: Path, job: dict) -> None:
+    from aeromap.change import run_change
+    from aeromap.web.publish import publish
+
+    progress = ProgressFile(folder / "progress.json", SHARES["change"])
+    before, after = (Path(p) for p in job["inputs"])
+    report = run_change([before, after], folder / "change", progress=lambda i, n: progress("change", i, n))
+    print(f"changes: {report['changes']} areas, {report['changed_area_m2']:.0f} m²", flush=True)
+    publish(after, folder / "web", change=folder / "change" / "change.tif",
+            progress=lambda layer, i, n: progress("tiles", i, n) if layer == "ortho" else None)
+    progress("zip", 1, 1)
+
+
+def main(folder: str) -> int:
+    folder = Path(folder)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout, force=True)
+    for noisy in ("distributed", "numba", "rasterio", "PIL", "fiona"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    job = json.loads((folder / "job.json").read_text())
+    try:
+        (run_change_task if job.get("kind") == "change" else run_map_task)(folder, job)
+    except AeromapError as exc:
+        print(f"Error: {exc}", flush=True)
+        return 1
+    except Exception as exc:
+        log.exception("unexpected %s", type(exc).__name__)
+        print(f"Error: unexpected {type(exc).__name__}: {exc}", flush=True)
+        return 1
+    print("done", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))

@@ -1,0 +1,83 @@
+"""A task's results as ``all.zip`` in ODM's layout, so that WebODM finds each where it looks::
+
+    odm_orthophoto/odm_orthophoto.tif   the orthophoto (COG, RGBA)
+    odm_dem/dtm.tif, odm_dem/dsm.tif    when asked for (dtm, dsm) or made (true-ortho)
+    orthophoto_tiles/{z}/{x}/{y}.png    XYZ tiles of the orthophoto
+    cameras.json                        the camera models, as OpenSfM writes them (normalised units)
+    images.json                         the photos' metadata, as ODM lists it
+    task_output.txt                     the console output
+    odm_report/report.json              aeromap's report; odm_report/cameras.json its poses
+
+Point clouds, meshes and textured models are not made, so they are absent.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+from aeromap.camera import load_cameras
+from aeromap.files import atomic_path
+from aeromap.photos import Photo
+
+
+def opensfm_cameras(cameras_json: Path, photos: dict[str, Photo]) -> dict:
+    """OpenSfM's ``cameras.json``: one entry per camera model, focal and principal point in units
+    of the larger image side, the principal point relative to the centre."""
+    _, frames = load_cameras(cameras_json)
+    models = {}
+    for name, (camera, _) in frames.items():
+        photo = photos.get(name)
+        make, model = (photo.make, photo.model) if photo else ("unknown", "unknown")
+        side = max(camera.width, camera.height)
+        key = f"v2 {make} {model} {camera.width} {camera.height} {camera.model.value} 0.0".lower()
+        d = camera.to_dict()
+        models[key] = {
+            "projection_type": camera.model.value, "width": camera.width, "height": camera.height,
+            "focal_x": camera.fx / side, "focal_y": camera.fy / side,
+            "c_x": (camera.cx + 0.5 - camera.width / 2) / side, "c_y": (camera.cy + 0.5 - camera.height / 2) / side,
+            **{k: d[k] for k in ("k1", "k2", "p1", "p2", "k3", "k4") if k in d},
+        }
+    return models
+
+
+def images_list(photos: list[Photo]) -> list[dict]:
+    """ODM's ``images.json``: what each photo's headers say."""
+    out = []
+    for p in photos:
+        attitude = p.gimbal or p.flight
+        out.append({
+            "filename": p.name, "width": p.width, "height": p.height, "camera_make": p.make,
+            "camera_model": p.model, "latitude": p.lat, "longitude": p.lon, "altitude": p.alt,
+            "band_name": "LWIR" if p.thermal else "RGB", "band_index": 0,
+            "utc_time": p.time.timestamp() * 1000 if p.time else None,
+            **({"yaw": attitude.yaw, "pitch": attitude.pitch, "roll": attitude.roll} if attitude else {}),
+        })
+    return out
+
+
+def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool) -> Path:
+    """``task_folder/all.zip`` from ``map/``, ``web/ortho/`` and the output; written whole or not at all."""
+    project, entries = task_folder / "map", {}
+    entries["odm_orthophoto/odm_orthophoto.tif"] = project / "orthophoto.tif"
+    if dtm:
+        entries["odm_dem/dtm.tif"] = project / "dtm.tif"
+    if dsm and (project / "dsm.tif").is_file():
+        entries["odm_dem/dsm.tif"] = project / "dsm.tif"
+    tiles = task_folder / "web" / "ortho"
+    for path in sorted(tiles.rglob("*.png")) if tiles.is_dir() else []:
+        entries[f"orthophoto_tiles/{path.relative_to(tiles).as_posix()}"] = path
+    entries["odm_report/report.json"] = project / "report.json"
+    entries["odm_report/cameras.json"] = project / "cameras.json"
+    entries["task_output.txt"] = task_folder / "task_output.txt"
+    by_name = {p.name: p for p in photos}
+    generated = {"cameras.json": json.dumps(opensfm_cameras(project / "cameras.json", by_name), indent=1),
+                 "images.json": json.dumps(images_list(photos), indent=1)}
+    path = task_folder / "all.zip"
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as archive:
+        for arcname, source in entries.items():   # GeoTIFFs and PNGs are compressed already
+            archive.write(source, arcname)
+        for arcname, text in generated.items():
+            archive.writestr(arcname, text, compress_type=zipfile.ZIP_DEFLATED)
+    return path
