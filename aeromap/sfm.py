@@ -366,6 +366,9 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dic
     options.refine_focal_length = config.refine_focal
     options.refine_extra_params = True
     options.print_summary = False
+    # Ceres sums the residuals of its threads in the order they finish: one thread, so the same
+    # photos give the same poses to the last bit (and the same map, pixel for pixel)
+    options.ceres.solver_options.num_threads = 1
     observations = rec.compute_num_observations()
     for threshold in (2 * config.max_error_px, config.max_error_px):
         pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)

@@ -109,11 +109,21 @@ def run_change_task(folder: Path, job: dict) -> None:
     progress("zip", 1, 1)
 
 
+def _quiet_libraries() -> None:
+    """COLMAP's and OpenCV's own logs off: aeromap reports their figures, a line per stage."""
+    import cv2
+    import pycolmap
+
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    pycolmap.logging.minloglevel = pycolmap.logging.Level.ERROR.value
+
+
 def main(folder: str) -> int:
     folder = Path(folder)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout, force=True)
-    for noisy in ("distributed", "numba", "rasterio", "PIL", "fiona"):
+    for noisy in ("distributed", "numba", "rasterio", "PIL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    _quiet_libraries()
     job = json.loads((folder / "job.json").read_text())
     try:
         (run_change_task if job.get("kind") == "change" else run_map_task)(folder, job)

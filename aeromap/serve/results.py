@@ -6,6 +6,7 @@
     cameras.json                        the camera models, as OpenSfM writes them (normalised units)
     images.json                         the photos' metadata, as ODM lists it
     task_output.txt                     the console output
+    odm_report/shots.geojson            the camera positions (WGS 84) and rotations, as ODM writes them
     odm_report/report.json              aeromap's report; odm_report/cameras.json its poses
 
 Point clouds, meshes and textured models are not made, so they are absent.
@@ -16,6 +17,10 @@ from __future__ import annotations
 import json
 import zipfile
 from pathlib import Path
+
+import cv2
+import numpy as np
+from pyproj import Transformer
 
 from aeromap.camera import load_cameras
 from aeromap.files import atomic_path
@@ -31,7 +36,7 @@ def opensfm_cameras(cameras_json: Path, photos: dict[str, Photo]) -> dict:
         photo = photos.get(name)
         make, model = (photo.make, photo.model) if photo else ("unknown", "unknown")
         side = max(camera.width, camera.height)
-        key = f"v2 {make} {model} {camera.width} {camera.height} {camera.model.value} 0.0".lower()
+        key = f"v2 {make} {model} {camera.width} {camera.height} {camera.model.value} {camera.fx / side:.4f}".lower()
         d = camera.to_dict()
         models[key] = {
             "projection_type": camera.model.value, "width": camera.width, "height": camera.height,
@@ -40,6 +45,22 @@ def opensfm_cameras(cameras_json: Path, photos: dict[str, Photo]) -> dict:
             **{k: d[k] for k in ("k1", "k2", "p1", "p2", "k3", "k4") if k in d},
         }
     return models
+
+
+def shots(cameras_json: Path) -> dict:
+    """ODM's ``odm_report/shots.geojson``: a point per photo at its camera centre (lon, lat, height)
+    with its size, normalised focal length and rotation (axis-angle, world to camera)."""
+    crs, frames = load_cameras(cameras_json)
+    to_wgs84 = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+    features = []
+    for name, (camera, pose) in frames.items():
+        lon, lat = to_wgs84.transform(pose.C[0], pose.C[1])
+        rotation = cv2.Rodrigues(np.asarray(pose.R_wc, float).T)[0].ravel()
+        features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [lon, lat, float(pose.C[2])]},
+                         "properties": {"filename": name, "width": camera.width, "height": camera.height,
+                                        "focal": camera.fx / max(camera.width, camera.height),
+                                        "rotation": rotation.tolist()}})
+    return {"type": "FeatureCollection", "features": features}
 
 
 def images_list(photos: list[Photo]) -> list[dict]:
@@ -73,7 +94,8 @@ def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool) 
     entries["task_output.txt"] = task_folder / "task_output.txt"
     by_name = {p.name: p for p in photos}
     generated = {"cameras.json": json.dumps(opensfm_cameras(project / "cameras.json", by_name), indent=1),
-                 "images.json": json.dumps(images_list(photos), indent=1)}
+                 "images.json": json.dumps(images_list(photos), indent=1),
+                 "odm_report/shots.geojson": json.dumps(shots(project / "cameras.json"))}
     path = task_folder / "all.zip"
     with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as archive:
         for arcname, source in entries.items():   # GeoTIFFs and PNGs are compressed already

@@ -102,7 +102,7 @@ class Receiver:
         parser = MultipartParser(params[b"boundary"], {
             "on_part_begin": self._begin, "on_header_field": self._hfield, "on_header_value": self._hvalue,
             "on_header_end": self._hend, "on_headers_finished": self._headers_done, "on_part_data": self._data,
-            "on_part_end": self._end})
+            "on_part_end": self._end}, max_header_size=MAX_FIELD_BYTES)   # a long name gets its own message
         try:
             async for chunk in request.stream():
                 parser.write(chunk)
