@@ -274,7 +274,7 @@ def create_app(config: ServeConfig) -> FastAPI:
         task = _committed(store, uuid)
         if task is None:
             return error(f"{uuid} not found")
-        report = task.folder / "map" / "report.json"
+        report = task.folder / ("change" if task.kind == "change" else "map") / "report.json"
         return {"status": int(task.status), "kind": task.kind, **_stage(task),
                 "has_map": (task.folder / "web" / "index.html").is_file(),
                 "report": _read_json(report) if task.status is Status.COMPLETED and report.is_file() else None}

@@ -98,6 +98,7 @@ def run_map_task(folder: Path, job: dict) -> None:
 
 def run_change_task(folder: Path, job: dict) -> None:
     from aeromap.change import run_change
+    from aeromap.serve.results import write_change_zip
     from aeromap.web.publish import publish
 
     progress = ProgressFile(folder / "progress.json", SHARES["change"])
@@ -106,6 +107,8 @@ def run_change_task(folder: Path, job: dict) -> None:
     print(f"changes: {report['changes']} areas, {report['changed_area_m2']:.0f} m²", flush=True)
     publish(after, folder / "web", change=folder / "change" / "change.tif",
             progress=lambda layer, i, n: progress("tiles", i, n) if layer == "ortho" else None)
+    progress("zip", 0, 1)
+    write_change_zip(folder)
     progress("zip", 1, 1)
 
 

@@ -8,7 +8,9 @@
     task_output.txt                     the console output
     odm_report/report.json              aeromap's report; odm_report/cameras.json its poses
 
-Point clouds, meshes and textured models are not made, so they are absent.
+Point clouds, meshes and textured models are not made, so they are absent. A change task's
+``all.zip`` holds its ``change/`` folder (change.tif, changes.geojson, overlays, report.json)
+and ``task_output.txt``.
 """
 
 from __future__ import annotations
@@ -80,4 +82,14 @@ def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool) 
             archive.write(source, arcname)
         for arcname, text in generated.items():
             archive.writestr(arcname, text, compress_type=zipfile.ZIP_DEFLATED)
+    return path
+
+
+def write_change_zip(task_folder: Path) -> Path:
+    """``task_folder/all.zip`` of a change task: ``change/`` and the output; written whole or not at all."""
+    change, path = task_folder / "change", task_folder / "all.zip"
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
+        for source in sorted(p for p in change.rglob("*") if p.is_file()):
+            archive.write(source, f"change/{source.relative_to(change).as_posix()}")
+        archive.write(task_folder / "task_output.txt", "task_output.txt")
     return path
