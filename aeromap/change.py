@@ -290,11 +290,14 @@ class Classifier:
         kmeans = KMeans(config.k, n_init=3, random_state=seed).fit(pca.transform(vectors))
         means = np.array([vectors[kmeans.labels_ == c].mean() if np.any(kmeans.labels_ == c) else -np.inf
                           for c in range(config.k)])
-        if config.method is Method.CELIK:            # the published rule: the highest cluster only
-            change = [int(np.argmax(means))]
+        typical, top = float(np.median(vectors)), int(np.argmax(means))
+        if means[top] <= typical:                    # a flat difference (the same image twice): nothing changed
+            change = []
+        elif config.method is Method.CELIK:          # the published rule: the highest cluster only
+            change = [top]
         else:              # and every other cluster far above the image's typical difference
-            typical = float(np.median(vectors))
-            change = sorted({int(np.argmax(means))} | {c for c in range(config.k) if means[c] >= CHANGE_RATIO * typical})
+            far = means >= max(CHANGE_RATIO * typical, np.nextafter(typical, np.inf))
+            change = sorted({top} | {int(c) for c in np.flatnonzero(far)})
         return cls(pca, kmeans, change, h)
 
     def features(self, diff: np.ndarray) -> np.ndarray:

@@ -84,6 +84,13 @@ def test_simulated_pair_is_found(site, tmp_path):
     assert (tmp_path / "before.png").exists() and (tmp_path / "after.png").exists()
 
 
+@pytest.mark.parametrize("method", ["multiscale", "celik"])
+def test_the_same_image_twice_has_no_change(site, tmp_path, method):
+    out, _ = site
+    report = run_change([out / "t0.tif", out / "t0.tif"], tmp_path, ChangeConfig(method=Method(method)))
+    assert report["pixels_changed"] == 0 and report["changes"] == 0
+
+
 def test_three_epochs_drop_the_one_off_shadow(site, tmp_path):
     out, truth = site
     report = run_change([out / "t0.tif", out / "t1.tif", out / "t2.tif"], tmp_path)

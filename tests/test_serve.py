@@ -367,7 +367,8 @@ def test_schemathesis_finds_no_server_error(tmp_path):
     with ServerProcess(tmp_path / "data") as server:
         run = subprocess.run([sys.executable, "-m", "schemathesis.cli", "run", f"{server.url}/openapi.json",
                               "--checks", "not_a_server_error", "--max-examples", "40", "--workers", "2",
-                              "--suppress-health-check", "all"], capture_output=True, text=True, timeout=600)
+                              "--suppress-health-check", "all"], capture_output=True, text=True, timeout=600,
+                             cwd=tmp_path)           # its cache folder goes there
         assert run.returncode == 0, run.stdout[-3000:]
         data = server.data
         outside = [p for p in data.rglob("*") if p.is_file() and not p.is_relative_to(data / "tasks")

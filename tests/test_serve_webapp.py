@@ -12,7 +12,6 @@ import io
 import json
 import os
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ import requests
 from PIL import Image
 
 from aeromap.serve.api import TOKEN_ERROR
+from tests.nodes import ServerProcess
 
 CHROMIUM = Path(os.environ.get("AEROMAP_CHROMIUM", "/usr/bin/chromium"))
 
@@ -43,39 +43,11 @@ AEROMAP = [sys.executable, "-c", "from aeromap.cli import main; main()"]
 # ---------------------------------------------------------------- the server
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def serving(data: Path, *options: str):
-    """``aeromap serve --data DATA`` on a free port, until the end of the block; yields its URL."""
-    port = free_port()
-    log = data.parent / f"{data.name}.log"
-    with open(log, "wb") as out:
-        server = subprocess.Popen([*AEROMAP, "serve", "--data", str(data), "--port", str(port), *options],
-                                  stdout=out, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                requests.get(f"{base}/info", timeout=2)
-                break
-            except requests.ConnectionError:
-                if server.poll() is not None or time.monotonic() > deadline:
-                    pytest.fail(f"aeromap serve did not start:\n{log.read_text()}")
-                time.sleep(0.2)
-        yield base
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
+    """``aeromap serve --data DATA OPTIONS…`` on a free port, until the end of the block; yields its URL."""
+    with ServerProcess(data, *options) as server:
+        yield server.url
 
 
 @pytest.fixture(scope="module")
