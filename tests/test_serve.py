@@ -20,7 +20,8 @@ import requests
 
 from aeromap.serve.api import _output
 from aeromap.serve.options import OptionError, check_options
-from aeromap.serve.store import Status, Task
+from aeromap.serve.runner import Runner
+from aeromap.serve.store import Status, Store, Task
 from aeromap.serve.uploads import UploadError, safe_name
 from aeromap.simulate import SurveySpec
 from tests.conftest import shared
@@ -97,6 +98,22 @@ def test_output_lines_sliced_as_javascript_does(tmp_path):
     assert _output(task, "2") == ["three"]
     assert _output(task, "-2") == ["two", "three"]
     assert _output(task, "9") == [] and _output(task, "x") == ["one", "two", "three"]
+
+
+def test_finished_tasks_and_stale_uploads_expire(tmp_path):
+    store = Store(tmp_path / "data")
+    runner = Runner(store, expire_hours=1)
+    now_ms = int(time.time() * 1000)
+    for name, status, committed, finished, created in [
+            ("old", Status.COMPLETED, 1, time.time() - 7200, now_ms), ("new", Status.FAILED, 1, time.time() - 60, now_ms),
+            ("running", Status.RUNNING, 1, None, now_ms - 9_000_000), ("stale", Status.QUEUED, 0, None, now_ms - 9_000_000),
+            ("uploading", Status.QUEUED, 0, None, now_ms)]:
+        uuid = str(uuidlib.uuid4())
+        store.create(uuid, name, [], created)
+        store.update(uuid, status=int(status), committed=committed, finished=finished)
+    runner.expire()
+    assert sorted(t.name for t in store.all()) == ["new", "running", "uploading"]
+    assert len(list((tmp_path / "data" / "tasks").iterdir())) == 3
 
 
 # ------------------------------------------------------------------------ the node answers as NodeODM
@@ -176,6 +193,15 @@ def test_pyodm_full_map_matches_aeromap_map(node, survey, cli_full, tmp_path):
     with requests.get(zip_url, stream=True, timeout=10) as answer:
         assert answer.headers["content-type"] == "application/zip"
         assert int(answer.headers["content-length"]) == (node.data / "tasks" / task.uuid / "all.zip").stat().st_size
+    # a restart that asks for the DSM too, from the ortho stage on: the reconstruction is kept,
+    # the DSM matched, and the mosaic (on the DTM, as before) the same
+    assert task.restart({"dtm": True, "dsm": True, "rerun-from": "ortho"})
+    task.wait_for_completion(interval=0.5)
+    again = task.output()
+    assert "stage ortho: started" in again and "stage dsm: started" in again and "stage sfm: started" not in again
+    task.download_assets(str(tmp_path / "again"))
+    assert (tmp_path / "again" / "odm_dem" / "dsm.tif").is_file()
+    assert_same_raster(tmp_path / "again" / "odm_orthophoto" / "odm_orthophoto.tif", cli_full)
 
 
 @pytest.mark.slow
@@ -254,6 +280,9 @@ def test_clusterodm_init_parallel_uploads_commit(node, survey):
 
     with ThreadPoolExecutor(4) as pool:
         assert list(pool.map(upload, chunks)) == [{"success": True}] * len(chunks)
+    gcp = "EPSG:32632\n500000 5200000 400 600 450 SIM_0001.JPG gcp1\n"
+    assert node.post(f"/task/new/upload/{wanted}", files=[("images", ("gcp_list.txt", gcp.encode()))]) == \
+        {"success": True}
     assert node.post(f"/task/new/upload/{wanted}", files={"name": (None, "x")}) == \
         {"error": "Need at least 1 file.", "noRetry": True}
     assert node.post(f"/task/new/commit/{wanted}") == {"uuid": wanted}
@@ -262,6 +291,8 @@ def test_clusterodm_init_parallel_uploads_commit(node, survey):
     info = node.wait(wanted)
     assert info["status"]["code"] == 40 and info["imagesCount"] == 12 and info["name"] == "cluster"
     assert info["dateCreated"] == 1700000000000
+    assert (node.data / "tasks" / wanted / "gcp" / "gcp_list.txt").read_text() == gcp   # kept for the run
+    assert any("gcp_list.txt" in line for line in node.get(f"/task/{wanted}/output"))
     assert {"uuid": wanted} in node.get("/task/list")
 
 
