@@ -586,6 +586,7 @@ def serve(host: str, port: int, data: Path | None, token, max_images, parallel: 
     from aeromap.serve.api import ServeConfig, create_app
     from aeromap.serve.uploads import Limits
 
+    logging.getLogger("python_multipart").setLevel(logging.ERROR)    # a malformed upload is answered, not logged
     limits = Limits(max_file=max_upload_mb << 20, max_task=int(max_task_gb * 2**30))
     config = ServeConfig(data=data or _default_data_dir(), token=token, max_images=max_images, parallel=parallel,
                          scheduler=scheduler, expire_hours=expire_hours, limits=limits)

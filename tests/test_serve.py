@@ -4,6 +4,7 @@ a cancel mid-stage, parallel tasks, a storm of /info calls, hostile uploads)."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import subprocess
@@ -13,10 +14,12 @@ import uuid as uuidlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import morecantile
 import numpy as np
 import pytest
 import rasterio
 import requests
+from PIL import Image
 
 from aeromap.serve.api import _output
 from aeromap.serve.options import OptionError, check_options
@@ -24,6 +27,7 @@ from aeromap.serve.runner import Runner
 from aeromap.serve.store import Status, Store, Task
 from aeromap.serve.uploads import UploadError, safe_name
 from aeromap.simulate import SurveySpec
+from aeromap.web.tiles import TileRenderer, tileset_of
 from tests.conftest import shared
 from tests.nodes import ServerProcess
 
@@ -170,7 +174,7 @@ def cli_full(survey, tmp_path_factory) -> Path:
 def test_pyodm_full_map_matches_aeromap_map(node, survey, cli_full, tmp_path):
     client = pyodm.Node("127.0.0.1", node.port)
     seen = []
-    task = client.create_task(photos_of(survey), {"dtm": True}, name="simulated")
+    task = client.create_task(photos_of(survey), {"dtm": True, "tiles": True}, name="simulated")
     task.wait_for_completion(status_callback=lambda info: seen.append(info.progress), interval=0.5)
     info = task.info()
     assert info.status.value == 40 and info.images_count == 12 and info.name == "simulated"
@@ -184,7 +188,7 @@ def test_pyodm_full_map_matches_aeromap_map(node, survey, cli_full, tmp_path):
                      "task_output.txt", "odm_report/report.json", "odm_report/shots.geojson"):
         assert (assets / expected).is_file(), expected
     assert not (assets / "odm_dem" / "dsm.tif").exists()          # not asked for
-    assert next((assets / "orthophoto_tiles").rglob("*.png"))
+    assert len(list((assets / "orthophoto_tiles").rglob("*.png"))) > 20
     with rasterio.open(assets / "odm_orthophoto" / "odm_orthophoto.tif") as src:
         assert src.crs.to_epsg() // 100 in (326, 327)              # the site's UTM zone
     assert_same_raster(assets / "odm_orthophoto" / "odm_orthophoto.tif", cli_full)
@@ -201,6 +205,7 @@ def test_pyodm_full_map_matches_aeromap_map(node, survey, cli_full, tmp_path):
     assert "stage ortho: started" in again and "stage dsm: started" in again and "stage sfm: started" not in again
     task.download_assets(str(tmp_path / "again"))
     assert (tmp_path / "again" / "odm_dem" / "dsm.tif").is_file()
+    assert not (tmp_path / "again" / "orthophoto_tiles").exists()  # tiles not asked for this time
     assert_same_raster(tmp_path / "again" / "odm_orthophoto" / "odm_orthophoto.tif", cli_full)
 
 
@@ -242,6 +247,18 @@ def test_cancel_mid_stage_then_restart_with_other_options(node, survey, tmp_path
     reference = cli_map(survey / "images", tmp_path / "quick", "--mode", "quick")
     task.download_assets(str(tmp_path / "assets"))
     assert_same_raster(tmp_path / "assets" / "odm_orthophoto" / "odm_orthophoto.tif", reference)
+    # the viewer's tiles are rendered when asked for: as aeromap.web.tiles renders them
+    tileset = tileset_of(reference)
+    centre = morecantile.tms.get("WebMercatorQuad").tile((tileset.bounds[0] + tileset.bounds[2]) / 2,
+                                                         (tileset.bounds[1] + tileset.bounds[3]) / 2, tileset.maxzoom)
+    tile_url = f"{node.url}/task/{task.uuid}/web/ortho/{centre.z}/{centre.x}/{centre.y}.png"
+    for _ in range(2):                                             # rendered, then read back
+        answer = requests.get(tile_url, timeout=10)
+        assert answer.status_code == 200 and answer.headers["content-type"] == "image/png"
+        served = np.moveaxis(np.asarray(Image.open(io.BytesIO(answer.content)).convert("RGBA")), 2, 0)
+        assert np.array_equal(served, TileRenderer(reference).render(centre))
+    assert requests.get(f"{node.url}/task/{task.uuid}/web/ortho/{centre.z}/0/0.png", timeout=10).status_code == 404
+    assert requests.get(f"{node.url}/task/{task.uuid}/web/index.html", timeout=10).status_code == 200
     assert task.remove()
     with pytest.raises(NodeResponseError, match="not found"):
         task.info()

@@ -26,6 +26,7 @@ from aeromap.serve.options import OPTIONS, OptionError, check_options
 from aeromap.serve.runner import Runner
 from aeromap.serve.store import FINISHED, UUID_PATTERN, Status, Store, Task
 from aeromap.serve.uploads import PHOTO_SUFFIXES, Limits, Receiver, UploadError
+from aeromap.serve.viewer import TileCache
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +62,7 @@ def create_app(config: ServeConfig) -> FastAPI:
     store = Store(config.data)
     runner = Runner(store, config.parallel, config.scheduler, config.expire_hours)
     progress_shown: dict[str, float] = {}        # NodeODM's progress never goes back within a run
+    tiles = TileCache()
 
     @asynccontextmanager
     async def lifespan(_app):
@@ -278,6 +280,13 @@ def create_app(config: ServeConfig) -> FastAPI:
         return {"status": int(task.status), "kind": task.kind, **_stage(task),
                 "has_map": (task.folder / "web" / "index.html").is_file(),
                 "report": _read_json(report) if task.status is Status.COMPLETED and report.is_file() else None}
+
+    @app.get("/task/{uuid}/web/{layer}/{z}/{x}/{y}.png")
+    def task_tile(uuid: str, layer: str, z: int, x: int, y: int):
+        """A tile of the task's map, rendered when first asked for (404 where there is no data)."""
+        task = _committed(store, uuid)
+        png = tiles.tile(task.folder / "web", layer, z, x, y) if task is not None else None
+        return Response(png, media_type="image/png") if png else Response(status_code=404)
 
     @app.get("/task/{uuid}/web/{path:path}")
     def task_web(uuid: str, path: str):

@@ -24,13 +24,23 @@ log = logging.getLogger("aeromap.serve.job")
 #: Each progress stage's share of a task, by kind of task. Stages that report no counts
 #: (poses, terrain) are passed on the way to the next one.
 SHARES = {
-    "full": {"photos": 2, "features": 15, "matching": 10, "mapping": 20, "ortho": 40, "tiles": 10, "zip": 3},
-    "full+dsm": {"photos": 2, "features": 12, "matching": 8, "mapping": 16, "dsm": 22, "ortho": 30, "tiles": 8,
-                 "zip": 2},
-    "quick": {"photos": 5, "ortho": 70, "tiles": 20, "zip": 5},
-    "true": {"photos": 2, "features": 10, "matching": 8, "mapping": 15, "dsm": 25, "ortho": 30, "tiles": 8, "zip": 2},
-    "change": {"change": 80, "tiles": 18, "zip": 2},
+    "full": {"photos": 2, "features": 20, "matching": 14, "mapping": 24, "ortho": 38, "zip": 2},
+    "full+dsm": {"photos": 2, "features": 14, "matching": 10, "mapping": 18, "dsm": 25, "ortho": 29, "zip": 2},
+    "quick": {"photos": 6, "ortho": 90, "zip": 4},
+    "true": {"photos": 2, "features": 12, "matching": 9, "mapping": 16, "dsm": 28, "ortho": 31, "zip": 2},
+    "change": {"change": 95, "zip": 5},
 }
+#: The share of the ``tiles`` option's pyramid, against the rest of the task's 100.
+TILES_SHARE = 40
+
+
+def shares_for(kind: str, tiles: bool) -> dict[str, float]:
+    """The stages' shares of a task of ``kind``, with the tile pyramid before the zip if asked for."""
+    shares = dict(SHARES[kind])
+    if tiles:
+        zip_share = shares.pop("zip")
+        shares.update(tiles=TILES_SHARE, zip=zip_share)
+    return shares
 
 
 @dataclass
@@ -75,38 +85,40 @@ def run_map_task(folder: Path, job: dict) -> None:
     from aeromap.pipeline import Mode, run_map
     from aeromap.serve.options import map_config
     from aeromap.serve.results import write_all_zip
-    from aeromap.web.publish import publish
+    from aeromap.serve.viewer import write_task_viewer
+    from aeromap.web.tiles import render_layer
 
     config = map_config(job["options"], job.get("scheduler"), job.get("resume", False))
     values = {o["name"]: o["value"] for o in job["options"]}
     kind = "full+dsm" if config.write_dsm else config.mode.value
-    progress = ProgressFile(folder / "progress.json", SHARES[kind])
+    progress = ProgressFile(folder / "progress.json", shares_for(kind, bool(values.get("tiles"))))
     gcp = sorted(p.name for p in (folder / "gcp").glob("*")) if (folder / "gcp").is_dir() else []
     if gcp:
         print(f"kept beside the photos: {', '.join(gcp)} (ground control is not used by this version)", flush=True)
-    report = run_map(folder / "images", folder / "map", config, progress)
+    project = folder / "map"
+    report = run_map(folder / "images", project, config, progress)
     print(f"orthophoto: {report['size_px'][1]} x {report['size_px'][0]} px at {report['resolution_m']:.3f} m, "
           f"{report['crs']}; {report['photos_used']} of {report['photos_total']} photos used", flush=True)
-    publish(folder / "map" / "orthophoto.tif", folder / "web", dem=folder / "map" / "dtm.tif",
-            workers=config.workers, progress=lambda layer, i, n: progress("tiles", i, n) if layer == "ortho" else None)
+    write_task_viewer(folder / "web", project / "orthophoto.tif", job.get("name", "aeromap"), dtm=project / "dtm.tif")
+    if values.get("tiles"):
+        render_layer(project / "orthophoto.tif", folder / "web" / "ortho", workers=config.workers,
+                     progress=lambda i, n: progress("tiles", i, n))
     progress("zip", 0, 1)
-    photos = scan(folder / "images").photos
-    write_all_zip(folder, photos, dtm=bool(values.get("dtm")),
-                  dsm=bool(values.get("dsm")) or config.mode is Mode.TRUE)
+    write_all_zip(folder, scan(folder / "images").photos, dtm=bool(values.get("dtm")),
+                  dsm=bool(values.get("dsm")) or config.mode is Mode.TRUE, tiles=bool(values.get("tiles")))
     progress("zip", 1, 1)
 
 
 def run_change_task(folder: Path, job: dict) -> None:
     from aeromap.change import run_change
     from aeromap.serve.results import write_change_zip
-    from aeromap.web.publish import publish
+    from aeromap.serve.viewer import write_task_viewer
 
     progress = ProgressFile(folder / "progress.json", SHARES["change"])
     before, after = (Path(p) for p in job["inputs"])
     report = run_change([before, after], folder / "change", progress=lambda i, n: progress("change", i, n))
     print(f"changes: {report['changes']} areas, {report['changed_area_m2']:.0f} m²", flush=True)
-    publish(after, folder / "web", change=folder / "change" / "change.tif",
-            progress=lambda layer, i, n: progress("tiles", i, n) if layer == "ortho" else None)
+    write_task_viewer(folder / "web", after, job.get("name", "changes"), change=folder / "change" / "change.tif")
     progress("zip", 0, 1)
     write_change_zip(folder)
     progress("zip", 1, 1)

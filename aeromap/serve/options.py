@@ -72,6 +72,9 @@ OPTIONS = (
            "Orthophoto resolution in cm / pixel; 0 = the photos' ground sample distance."),
     Option("dsm", "bool", "false", "bool", "Write a digital surface model, matched from the photos (odm_dem/dsm.tif)."),
     Option("dtm", "bool", "false", "bool", "Write the digital terrain model (odm_dem/dtm.tif)."),
+    Option("tiles", "bool", "false", "bool",
+           "Also write XYZ tiles of the orthophoto (orthophoto_tiles/ in all.zip). The node's own viewer "
+           "does not need them: it renders the tiles it shows when they are asked for."),
     Option("max-concurrency", "int", str(os.cpu_count() or 1), "positive integer",
            "The most processes a task uses for its per-photo work."),
     Option("rerun-from", "enum", "", ["", *STAGES],

@@ -2,7 +2,7 @@
 
     odm_orthophoto/odm_orthophoto.tif   the orthophoto (COG, RGBA)
     odm_dem/dtm.tif, odm_dem/dsm.tif    when asked for (dtm, dsm) or made (true-ortho)
-    orthophoto_tiles/{z}/{x}/{y}.png    XYZ tiles of the orthophoto
+    orthophoto_tiles/{z}/{x}/{y}.png    XYZ tiles of the orthophoto (with the ``tiles`` option, as ODM)
     cameras.json                        the camera models, as OpenSfM writes them (normalised units)
     images.json                         the photos' metadata, as ODM lists it
     task_output.txt                     the console output
@@ -80,17 +80,18 @@ def images_list(photos: list[Photo]) -> list[dict]:
     return out
 
 
-def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool) -> Path:
-    """``task_folder/all.zip`` from ``map/``, ``web/ortho/`` and the output; written whole or not at all."""
+def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool, tiles: bool) -> Path:
+    """``task_folder/all.zip`` from ``map/``, ``web/ortho/`` (with ``tiles``) and the output;
+    written whole or not at all."""
     project, entries = task_folder / "map", {}
     entries["odm_orthophoto/odm_orthophoto.tif"] = project / "orthophoto.tif"
     if dtm:
         entries["odm_dem/dtm.tif"] = project / "dtm.tif"
     if dsm and (project / "dsm.tif").is_file():
         entries["odm_dem/dsm.tif"] = project / "dsm.tif"
-    tiles = task_folder / "web" / "ortho"
-    for path in sorted(tiles.rglob("*.png")) if tiles.is_dir() else []:
-        entries[f"orthophoto_tiles/{path.relative_to(tiles).as_posix()}"] = path
+    tiles_folder = task_folder / "web" / "ortho"
+    for path in sorted(tiles_folder.rglob("*.png")) if tiles else []:
+        entries[f"orthophoto_tiles/{path.relative_to(tiles_folder).as_posix()}"] = path
     entries["odm_report/report.json"] = project / "report.json"
     entries["odm_report/cameras.json"] = project / "cameras.json"
     entries["task_output.txt"] = task_folder / "task_output.txt"

@@ -85,8 +85,9 @@ class Runner:
     # ----------------------------------------------------------------------- one task
 
     def _launch(self, task: Task) -> None:
-        job = {"kind": task.kind, "options": task.options, "scheduler": self.scheduler, "resume": task.resume,
-               "inputs": json.loads((task.folder / "inputs.json").read_text()) if task.kind == "change" else None}
+        inputs = json.loads((task.folder / "inputs.json").read_text()) if task.kind == "change" else None
+        job = {"kind": task.kind, "name": task.name, "options": task.options, "scheduler": self.scheduler,
+               "resume": task.resume, "inputs": inputs}
         (task.folder / "job.json").write_text(json.dumps(job))
         (task.folder / "progress.json").unlink(missing_ok=True)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "DASK_LOGGING__DISTRIBUTED": "critical"}
