@@ -99,8 +99,13 @@ def main() -> None:
     print(f"  aeromap map + tiles      {cmd_tiles:7.1f} s")
     print(f"  PyODM → aeromap serve    {wall:7.1f} s  (upload {median['upload_s']:.1f} s, processing "
           f"{median['processing_s']:.1f} s, download {median['download_s']:.1f} s)")
-    print(f"  overhead against map + tiles: {100 * (wall / cmd_tiles - 1):+.1f} %;  against map alone: "
-          f"{100 * (wall / cmd_map - 1):+.1f} %;  same orthophoto: {all(r['same_pixels'] for r in rows)}")
+    overhead = [row["server"]["wall_s"] / row["command"]["map_s"] - 1 for row in rows]
+    print(f"  overhead against the map alone, per round: {', '.join(f'{100 * o:+.1f} %' for o in overhead)}; "
+          f"median {100 * float(np.median(overhead)):+.1f} %")
+    fastest = min(r["server"]["wall_s"] for r in rows) / min(r["command"]["map_s"] for r in rows) - 1
+    print(f"  fastest against fastest (the least disturbed rounds): {100 * fastest:+.1f} %")
+    print(f"  against map + tiles: {100 * (wall / cmd_tiles - 1):+.1f} %;  "
+          f"same orthophoto every round: {all(r['same_pixels'] for r in rows)}")
     if args.json:
         args.json.write_text(json.dumps({"rounds": rows, "median": median}, default=str, indent=1))
 

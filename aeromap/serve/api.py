@@ -183,6 +183,7 @@ def create_app(config: ServeConfig) -> FastAPI:
                          error=f"{count} images uploaded, but this node can only process up to {config.max_images}.")
         else:
             store.update(task.uuid, committed=1, images=count)
+            runner.wake()
 
     # ------------------------------------------------------------------- one task
 
@@ -236,6 +237,7 @@ def create_app(config: ServeConfig) -> FastAPI:
             if task.status not in FINISHED:
                 return JSONResponse({"success": False, "error": "Task cannot be restarted"})
             runner.restart(task, opts)
+            runner.wake()
             progress_shown.pop(task.uuid, None)
         return await _task_action(request, restart)
 

@@ -31,12 +31,13 @@ class Runner:
     """Runs the tasks of ``store``; :meth:`start` its thread, :meth:`stop` it."""
 
     def __init__(self, store: Store, parallel: int = 1, scheduler: str | None = None,
-                 expire_hours: float = 48.0, poll_s: float = 0.5):
+                 expire_hours: float = 48.0, poll_s: float = 0.1):
         self.store, self.parallel, self.scheduler = store, parallel, scheduler
         self.expire_s, self.poll_s = expire_hours * 3600, poll_s
         self.processes: dict[str, subprocess.Popen] = {}
         self.lock = threading.RLock()
-        self._stop = threading.Event()
+        self._stop, self._wake = threading.Event(), threading.Event()
+        self._expired = 0.0                      # when expire() last ran
         self._thread = threading.Thread(target=self._loop, name="aeromap-runner", daemon=True)
 
     # ----------------------------------------------------------------------- lifecycle
@@ -48,6 +49,7 @@ class Runner:
     def stop(self, end_tasks: bool = True) -> None:
         """Stop the thread; with ``end_tasks`` end the running tasks too (they resume on the next start)."""
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=5)
         if end_tasks:
             for uuid in list(self.processes):
@@ -68,7 +70,12 @@ class Runner:
                 self.tick()
             except Exception:                  # the queue must outlive any one task's trouble
                 log.exception("runner")
-            self._stop.wait(self.poll_s)
+            self._wake.wait(self.poll_s)
+            self._wake.clear()
+
+    def wake(self) -> None:
+        """Start what was queued without waiting for the next round."""
+        self._wake.set()
 
     def tick(self) -> None:
         """One round: collect ended processes, start queued tasks, expire old ones."""
@@ -80,7 +87,8 @@ class Runner:
                 if len(self.processes) >= self.parallel:
                     break
                 self._launch(task)
-        self.expire()
+        if time.time() - self._expired > 60:
+            self.expire()
 
     # ----------------------------------------------------------------------- one task
 
@@ -147,7 +155,8 @@ class Runner:
 
     def expire(self) -> None:
         """Remove finished tasks, and uploads never committed, older than the expiry time."""
-        old = time.time() - self.expire_s
+        self._expired = time.time()
+        old = self._expired - self.expire_s
         for task in self.store.all("(status IN (?, ?, ?) AND finished < ?) OR (committed = 0 AND date_created < ?)",
                                    *(int(s) for s in FINISHED), old, int(old * 1000)):
             log.info("task %s: expired", task.uuid)
