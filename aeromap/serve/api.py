@@ -20,6 +20,7 @@ import psutil
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
 
 from aeromap import __version__
 from aeromap.serve.options import OPTIONS, OptionError, check_options
@@ -72,7 +73,6 @@ def create_app(config: ServeConfig) -> FastAPI:
 
     app = FastAPI(title="aeromap processing node", version=__version__, lifespan=lifespan,
                   description="NodeODM's API (WebODM, PyODM and ClusterODM drive it unchanged) and aeromap's web app.")
-    app.state.store, app.state.runner = store, runner
     app.mount("/app", StaticFiles(directory=str(resources.files("aeromap.serve") / "static")), name="app")
 
     @app.middleware("http")
@@ -169,18 +169,24 @@ def create_app(config: ServeConfig) -> FastAPI:
         if count == 0:
             store.delete(new)
             return error("Need at least 1 file or a zip file url.")
-        if config.max_images and count > config.max_images:
+        if too_many(count):
             store.delete(new)
-            return error(f"{count} images uploaded, but this node can only process up to {config.max_images}.")
+            return error(too_many(count))
         store.update(new, name=_name(receiver.fields.get("name")), options=opts,
                      date_created=_date(receiver.fields.get("dateCreated")))
         _commit(store.get(new), count)
         return {"uuid": new}
 
-    def _commit(task: Task, count: int) -> None:
+    def too_many(count: int) -> str | None:
         if config.max_images and count > config.max_images:
+            return f"{count} images uploaded, but this node can only process up to {config.max_images}."
+        return None
+
+    def _commit(task: Task, count: int) -> None:
+        """The task may run (or, over ``--max-images``, has FAILED, as NodeODM answers a commit)."""
+        if too_many(count):
             store.update(task.uuid, committed=1, images=count, status=int(Status.FAILED), finished=time.time(),
-                         error=f"{count} images uploaded, but this node can only process up to {config.max_images}.")
+                         error=too_many(count))
         else:
             store.update(task.uuid, committed=1, images=count)
             runner.wake()
@@ -252,8 +258,8 @@ def create_app(config: ServeConfig) -> FastAPI:
         task = _committed(store, str(body["uuid"]))
         if task is None:
             return JSONResponse({"success": False, "error": f"{body['uuid']} not found"})
-        try:
-            answer = action(task, body)
+        try:                                     # a cancel waits for the task's processes: not on the event loop
+            answer = await run_in_threadpool(action, task, body)
         except OptionError as exc:
             return error(str(exc))
         return answer or {"success": True}
