@@ -6,6 +6,7 @@
     python docs/figures.py viewer OUT.jpg INDEX.html [ZOOM_IN]    # the web viewer in Chromium
     python docs/figures.py live OUT.jpg PHOTOS_DIR N...           # the live map after N photos
     python docs/figures.py true OUT.jpg SURVEY LABEL=ORTHO.tif...  # crops around the tallest roofs
+    python docs/figures.py serve OUT.jpg URL UUID                 # aeromap serve's web app, a task's map open
 """
 
 from __future__ import annotations
@@ -103,6 +104,20 @@ def viewer(out: str, index: str, zoom_in: str = "0") -> None:
     playwright.stop()
 
 
+def serve(out: str, url: str, uuid: str) -> None:
+    """The web app at ``url`` with the finished task ``uuid``'s map open in its viewer."""
+    playwright, page = _browser(1280, 820)
+    page.goto(url)
+    row = page.locator(f'.task[data-uuid="{uuid}"]')
+    row.locator(".open-map").click()
+    frame = page.frame_locator("#map-frame")
+    frame.locator("img.leaflet-tile-loaded").first.wait_for()
+    page.wait_for_timeout(2500)
+    image = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+    cv2.imwrite(out, image, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    playwright.stop()
+
+
 def live(out: str, photos: str, *counts: str) -> None:
     """Fly ``aeromap live`` over the photos (in a temporary folder), keep a copy of the web map
     after each of the given numbers of photos, and show the copies side by side, all framed on
@@ -170,5 +185,6 @@ def _crop_around(path: str, e: float, n: float, half_m: float, label: str, px: i
 
 
 if __name__ == "__main__":
-    commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live, "true": true}
+    commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live, "true": true,
+                "serve": serve}
     commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -258,7 +258,8 @@ def test_cancel_mid_stage_then_restart_with_other_options(node, survey, tmp_path
         served = np.moveaxis(np.asarray(Image.open(io.BytesIO(answer.content)).convert("RGBA")), 2, 0)
         assert np.array_equal(served, TileRenderer(reference).render(centre))
     assert requests.get(f"{node.url}/task/{task.uuid}/web/ortho/{centre.z}/0/0.png", timeout=10).status_code == 404
-    assert requests.get(f"{node.url}/task/{task.uuid}/web/index.html", timeout=10).status_code == 200
+    for page in ("index.html", "viewer/leaflet/images/layers.png"):       # the viewer's own files, not tiles
+        assert requests.get(f"{node.url}/task/{task.uuid}/web/{page}", timeout=10).status_code == 200, page
     assert task.remove()
     with pytest.raises(NodeResponseError, match="not found"):
         task.info()

@@ -289,7 +289,7 @@ def create_app(config: ServeConfig) -> FastAPI:
                 "has_map": (task.folder / "web" / "index.html").is_file(),
                 "report": _read_json(report) if task.status is Status.COMPLETED and report.is_file() else None}
 
-    @app.get("/task/{uuid}/web/{layer}/{z}/{x}/{y}.png")
+    @app.get("/task/{uuid}/web/{layer}/{z:int}/{x:int}/{y:int}.png")
     def task_tile(uuid: str, layer: str, z: int, x: int, y: int):
         """A tile of the task's map, rendered when first asked for (404 where there is no data)."""
         task = _committed(store, uuid)
