@@ -409,6 +409,11 @@ def test_max_images_answered_as_nodeodm_does(tmp_path, survey):
         task = pyodm.Node("127.0.0.1", server.port).create_task(photos_of(survey)[:6])
         info = server.wait(task.uuid)
         assert info["status"] == {"code": 30, "errorMessage": "6 images uploaded, but this node can only process up to 5."}
+        one_shot = server.post("/task/new", files=files[:5] + [("name", (None, "one shot")), ("options", (
+            None, json.dumps([{"name": "fast-orthophoto", "value": True}])))])
+        info = server.wait(one_shot["uuid"])
+        assert info["status"]["code"] == 40 and info["name"] == "one shot" and info["imagesCount"] == 5
+        assert info["options"] == [{"name": "fast-orthophoto", "value": True}]
 
 
 @pytest.mark.slow
