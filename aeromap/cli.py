@@ -581,8 +581,11 @@ def serve(host: str, port: int, data: Path | None, token, max_images, parallel: 
     Web app:   http://127.0.0.1:3000/   (with --token: /?token=TOKEN)
     Tasks resume after a restart; finished ones expire after --expire-hours.
     """
+    import socket
+
     import uvicorn
 
+    from aeromap.errors import InputError
     from aeromap.serve.api import ServeConfig, create_app
     from aeromap.serve.uploads import Limits
 
@@ -590,8 +593,16 @@ def serve(host: str, port: int, data: Path | None, token, max_images, parallel: 
     limits = Limits(max_file=max_upload_mb << 20, max_task=int(max_task_gb * 2**30))
     config = ServeConfig(data=data or _default_data_dir(), token=token, max_images=max_images, parallel=parallel,
                          scheduler=scheduler, expire_hours=expire_hours, limits=limits)
+    app = create_app(config)
+    with socket.socket() as probe:                # uvicorn's own complaint is a traceback-like log line
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)     # as uvicorn binds: a listener refuses it
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise InputError(f"{host}:{port}: cannot listen there ({exc.strerror}): another node on that port? "
+                             "give --port") from None
     click.echo(f"aeromap node on http://{host}:{port}/  (tasks in {config.data})")
-    uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
+    uvicorn.run(app, host=host, port=port, log_level="warning")
 
 
 @main.command()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -159,6 +160,21 @@ def test_wrong_token_refused_everywhere(tmp_path):
             assert answer.status_code == 200 and "Invalid authentication token" in answer.json()["error"], path
         assert requests.post(server.url + "/task/new/init", timeout=5).json()["error"].startswith("Invalid auth")
         assert pyodm.Node("127.0.0.1", server.port, token="s3cret").info().engine == "aeromap"
+
+
+def test_serve_refuses_a_file_as_data_and_a_port_in_use(tmp_path):
+    (tmp_path / "data").write_text("not a folder")
+    run = subprocess.run([*CLI, "serve", "--data", str(tmp_path / "data"), "--port", "0"], capture_output=True, text=True)
+    assert run.returncode == 1 and run.stderr.strip() == f"Error: {tmp_path / 'data'}: is a file, not a folder: " \
+                                                         "give another output folder"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run = subprocess.run([*CLI, "serve", "--data", str(tmp_path / "node"), "--port", str(port)],
+                             capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1 and "cannot listen there" in run.stderr and "Traceback" not in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
 
 
 # ------------------------------------------------------------------------ maps through the real client

@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from aeromap.files import make_folder
+
 UUID_PATTERN = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$")
 
 
@@ -86,7 +88,7 @@ class Store:
 
     def __init__(self, data: str | Path):
         self.data = Path(data)
-        (self.data / "tasks").mkdir(parents=True, exist_ok=True)
+        make_folder(self.data / "tasks")
         self.path = self.data / "tasks.sqlite"
         self._local = threading.local()
         with self._db() as db:
