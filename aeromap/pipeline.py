@@ -212,7 +212,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     terrain, grid, gsd = _terrain(project, inputs["terrain"], config, crs, frames, points, takeoff)
     if config.mode is Mode.TRUE:
         terrain, grid = _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"), takeoff)
-    elif config.write_dsm and config.mode is Mode.FULL:
+    elif config.write_dsm:                            # full mode (MapConfig.check refuses quick)
         _surface(project, inputs["dsm"], config, frames, terrain, grid, executor, tick("dsm"), takeoff)
 
     if not project.finished("ortho", inputs["ortho"]):

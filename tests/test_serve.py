@@ -24,7 +24,7 @@ from PIL import Image
 
 from aeromap.serve.api import _output
 from aeromap.serve.options import OptionError, check_options
-from aeromap.serve.runner import Runner
+from aeromap.serve.runner import Runner, _group_alive
 from aeromap.serve.store import Status, Store, Task
 from aeromap.serve.uploads import UploadError, safe_name
 from aeromap.simulate import SurveySpec
@@ -247,7 +247,9 @@ def test_cancel_mid_stage_then_restart_with_other_options(node, survey, tmp_path
     while node.get(f"/task/{task.uuid}/stage").get("stage") not in ("features", "matching", "mapping", "ortho"):
         assert time.time() < deadline, "the task never started its sfm stage"
         time.sleep(0.2)
-    pid = node.get(f"/task/{task.uuid}/info")["status"]["code"] == 20 and _task_pid(node, task.uuid)
+    assert node.get(f"/task/{task.uuid}/info")["status"]["code"] == 20
+    pid = _task_pid(node, task.uuid)
+    assert pid and _group_alive(pid)
     start = time.time()
     assert task.cancel()
     assert node.wait(task.uuid, codes=(50,), timeout=5)["status"]["code"] == 50
@@ -283,16 +285,7 @@ def test_cancel_mid_stage_then_restart_with_other_options(node, survey, tmp_path
 
 
 def _task_pid(node: ServerProcess, uuid: str) -> int:
-    import sqlite3
-
-    with sqlite3.connect(node.data / "tasks.sqlite") as db:
-        return db.execute("SELECT pid FROM tasks WHERE uuid = ?", (uuid,)).fetchone()[0]
-
-
-def _group_alive(pgid: int) -> bool:
-    from aeromap.serve.runner import _group_alive as alive
-
-    return alive(pgid)
+    return Store(node.data).get(uuid).pid
 
 
 # ------------------------------------------------------------------------ ClusterODM's way in

@@ -118,9 +118,6 @@ def create_app(config: ServeConfig) -> FastAPI:
             opts = _options_of(form.get("options"))
         except OptionError as exc:
             return error(str(exc))
-        existing = store.get(new)
-        if existing is not None:                   # ClusterODM retrying an init it made: start over
-            store.delete(new)
         store.create(new, _name(form.get("name")), opts, _date(form.get("dateCreated")))
         return {"uuid": new}
 
@@ -155,8 +152,6 @@ def create_app(config: ServeConfig) -> FastAPI:
         new = _new_uuid(request, store)
         if isinstance(new, JSONResponse):
             return new
-        if store.get(new) is not None:
-            store.delete(new)
         task = store.create(new, "", [], _date(None))
         receiver = Receiver(task.folder, config.limits)
         try:
@@ -346,7 +341,8 @@ def _committed(store: Store, uuid: str) -> Task | None:
 
 
 def _new_uuid(request: Request, store: Store) -> str | JSONResponse:
-    """The uuid a new task gets: the ``set-uuid`` header's (ClusterODM) if valid and free, else a new one."""
+    """The uuid a new task gets: the ``set-uuid`` header's (ClusterODM) if valid and not taken by a
+    committed task, else a new one."""
     wanted = request.headers.get("set-uuid")
     if wanted is None:
         return str(uuidlib.uuid4())

@@ -81,15 +81,14 @@ class ProgressFile:
 
 
 def run_map_task(folder: Path, job: dict) -> None:
-    from aeromap.photos import scan
     from aeromap.pipeline import Mode, run_map
-    from aeromap.serve.options import map_config
+    from aeromap.serve.options import map_config, option_values
     from aeromap.serve.results import write_all_zip
     from aeromap.serve.viewer import write_task_viewer
     from aeromap.web.tiles import render_layer
 
     config = map_config(job["options"], job.get("scheduler"), job.get("resume", False))
-    values = {o["name"]: o["value"] for o in job["options"]}
+    values = option_values(job["options"])
     kind = "full+dsm" if config.write_dsm else config.mode.value
     progress = ProgressFile(folder / "progress.json", shares_for(kind, bool(values.get("tiles"))))
     gcp = sorted(p.name for p in (folder / "gcp").glob("*")) if (folder / "gcp").is_dir() else []
@@ -104,8 +103,8 @@ def run_map_task(folder: Path, job: dict) -> None:
         render_layer(project / "orthophoto.tif", folder / "web" / "ortho", workers=config.workers,
                      progress=lambda i, n: progress("tiles", i, n))
     progress("zip", 0, 1)
-    write_all_zip(folder, scan(folder / "images").photos, dtm=bool(values.get("dtm")),
-                  dsm=bool(values.get("dsm")) or config.mode is Mode.TRUE, tiles=bool(values.get("tiles")))
+    write_all_zip(folder, dtm=bool(values.get("dtm")), dsm=bool(values.get("dsm")) or config.mode is Mode.TRUE,
+                  tiles=bool(values.get("tiles")))
     progress("zip", 1, 1)
 
 

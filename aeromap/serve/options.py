@@ -32,17 +32,17 @@ class Option:
 
     def parse(self, raw: object) -> bool | int | float | str:
         """``raw`` (a JSON value or its string) as this option's type; :class:`OptionError` if not."""
-        text = str(raw).strip().lower() if isinstance(raw, bool) else str(raw).strip()
+        text = str(raw).strip()
         try:
             if self.type == "bool":
                 if text.lower() not in ("true", "false", "1", "0"):
                     raise ValueError
                 return text.lower() in ("true", "1")
             if self.type == "int":
-                value = int(float(text)) if float(text).is_integer() else None
-                if value is None or value < 1:
+                number = float(text)
+                if not number.is_integer() or number < 1:
                     raise ValueError
-                return value
+                return int(number)
             if self.type == "float":
                 value = float(text)
                 if not 0 <= value < float("inf"):
@@ -96,9 +96,14 @@ def check_options(raw: object) -> list[dict]:
     return [{"name": name, "value": value} for name, value in checked.items()]
 
 
+def option_values(options: list[dict]) -> dict[str, object]:
+    """``{name: value}`` of a task's options (the ``[{"name", "value"}]`` list clients send)."""
+    return {o["name"]: o["value"] for o in options}
+
+
 def map_config(options: list[dict], scheduler: str | None = None, resume: bool = False) -> MapConfig:
     """The :class:`MapConfig` of a task's checked ``options``."""
-    values = {o["name"]: o["value"] for o in options}
+    values = option_values(options)
     mode = Mode.QUICK if values.get("fast-orthophoto") else Mode.TRUE if values.get("true-ortho") else Mode.FULL
     resolution = values.get("orthophoto-resolution") or None
     address = scheduler is not None and "://" in scheduler       # a cluster's workers are its own

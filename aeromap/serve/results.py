@@ -24,19 +24,18 @@ import cv2
 import numpy as np
 from pyproj import Transformer
 
-from aeromap.camera import load_cameras
+from aeromap.camera import Camera, Pose, load_cameras
 from aeromap.files import atomic_path
-from aeromap.photos import Photo
+from aeromap.photos import Photo, read_photo
 
 
-def opensfm_cameras(cameras_json: Path, photos: dict[str, Photo]) -> dict:
+def opensfm_cameras(frames: dict[str, tuple[Camera, Pose]], photos: dict[str, Photo]) -> dict:
     """OpenSfM's ``cameras.json``: one entry per camera model, focal and principal point in units
-    of the larger image side, the principal point relative to the centre."""
-    _, frames = load_cameras(cameras_json)
+    of the larger image side, the principal point relative to the centre. ``frames`` as
+    :func:`~aeromap.camera.load_cameras` reads them, ``photos`` by name."""
     models = {}
     for name, (camera, _) in frames.items():
-        photo = photos.get(name)
-        make, model = (photo.make, photo.model) if photo else ("unknown", "unknown")
+        make, model = photos[name].make, photos[name].model
         side = max(camera.width, camera.height)
         key = f"v2 {make} {model} {camera.width} {camera.height} {camera.model.value} {camera.fx / side:.4f}".lower()
         d = camera.to_dict()
@@ -49,10 +48,9 @@ def opensfm_cameras(cameras_json: Path, photos: dict[str, Photo]) -> dict:
     return models
 
 
-def shots(cameras_json: Path) -> dict:
+def shots(crs: str, frames: dict[str, tuple[Camera, Pose]]) -> dict:
     """ODM's ``odm_report/shots.geojson``: a point per photo at its camera centre (lon, lat, height)
     with its size, normalised focal length and rotation (axis-angle, world to camera)."""
-    crs, frames = load_cameras(cameras_json)
     to_wgs84 = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
     features = []
     for name, (camera, pose) in frames.items():
@@ -80,9 +78,9 @@ def images_list(photos: list[Photo]) -> list[dict]:
     return out
 
 
-def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool, tiles: bool) -> Path:
+def write_all_zip(task_folder: Path, dtm: bool, dsm: bool, tiles: bool) -> Path:
     """``task_folder/all.zip`` from ``map/``, ``web/ortho/`` (with ``tiles``) and the output;
-    written whole or not at all."""
+    written whole or not at all. The photos listed are those the map used (``map/cameras.json``)."""
     project, entries = task_folder / "map", {}
     entries["odm_orthophoto/odm_orthophoto.tif"] = project / "orthophoto.tif"
     if dtm:
@@ -95,10 +93,11 @@ def write_all_zip(task_folder: Path, photos: list[Photo], dtm: bool, dsm: bool, 
     entries["odm_report/report.json"] = project / "report.json"
     entries["odm_report/cameras.json"] = project / "cameras.json"
     entries["task_output.txt"] = task_folder / "task_output.txt"
-    by_name = {p.name: p for p in photos}
-    generated = {"cameras.json": json.dumps(opensfm_cameras(project / "cameras.json", by_name), indent=1),
-                 "images.json": json.dumps(images_list(photos), indent=1),
-                 "odm_report/shots.geojson": json.dumps(shots(project / "cameras.json"))}
+    crs, frames = load_cameras(project / "cameras.json")
+    photos = {name: read_photo(task_folder / "images" / name) for name in frames}
+    generated = {"cameras.json": json.dumps(opensfm_cameras(frames, photos), indent=1),
+                 "images.json": json.dumps(images_list(list(photos.values())), indent=1),
+                 "odm_report/shots.geojson": json.dumps(shots(crs, frames))}
     path = task_folder / "all.zip"
     with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as archive:
         for arcname, source in entries.items():   # GeoTIFFs and PNGs are compressed already

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import psutil
 
-from aeromap.serve.options import STAGES
+from aeromap.serve.options import STAGES, option_values
 from aeromap.serve.store import FINISHED, Status, Store, Task
 
 log = logging.getLogger(__name__)
@@ -46,14 +47,13 @@ class Runner:
         self.recover()
         self._thread.start()
 
-    def stop(self, end_tasks: bool = True) -> None:
-        """Stop the thread; with ``end_tasks`` end the running tasks too (they resume on the next start)."""
+    def stop(self) -> None:
+        """Stop the thread and end the running tasks (they resume on the next start)."""
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=5)
-        if end_tasks:
-            for uuid in list(self.processes):
-                self._end_process(uuid)
+        for uuid in list(self.processes):
+            self._end_process(uuid)
 
     def recover(self) -> None:
         """After a restart: end what the last server left running, and queue it to resume."""
@@ -132,7 +132,7 @@ class Runner:
         ``rerun-from`` in the options, from that stage on. The output starts afresh."""
         with self.lock:
             options = task.options if options is None else options
-            rerun = {o["name"]: o["value"] for o in options}.get("rerun-from")
+            rerun = option_values(options).get("rerun-from")
             if rerun:
                 forget_stages(task.folder / "map", rerun)
             for stale in ("all.zip", "progress.json"):
@@ -162,17 +162,12 @@ class Runner:
             log.info("task %s: expired", task.uuid)
             self.store.delete(task.uuid)
 
-    def queue_count(self) -> int:
-        return self.store.queue_length()
-
 
 def forget_stages(project: Path, first: str) -> None:
     """Make a resumed run of ``project`` run ``first`` and every stage after it again."""
     for name in STAGES[STAGES.index(first):]:
         (project / "stages" / f"{name}.json").unlink(missing_ok=True)
     if STAGES.index(first) <= STAGES.index("sfm"):
-        import shutil
-
         shutil.rmtree(project / "sfm", ignore_errors=True)
 
 

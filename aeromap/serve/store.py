@@ -77,10 +77,6 @@ class Task:
             return self.processing_ms + int((time.time() - self.started) * 1000)
         return self.processing_ms
 
-    @property
-    def option_values(self) -> dict[str, object]:
-        return {o["name"]: o["value"] for o in self.options}
-
 
 class Store:
     """Tasks in ``DATA/tasks.sqlite``, their folders in ``DATA/tasks/<uuid>/``. Safe to use from
@@ -108,6 +104,11 @@ class Store:
         return self.data / "tasks" / uuid
 
     def create(self, uuid: str, name: str, options: list[dict], date_created: int, kind: str = "map") -> Task:
+        """A new task, QUEUED and not yet committed. A task of that uuid still uploading is replaced:
+        ClusterODM retries the whole init, upload, commit with the same uuid, and the retry starts over."""
+        leftover = self.get(uuid)
+        if leftover is not None and not leftover.committed:
+            self.delete(uuid)
         self.folder(uuid).mkdir(parents=True)
         self._db().execute("INSERT INTO tasks (uuid, name, kind, date_created, options, status) VALUES (?,?,?,?,?,?)",
                            (uuid, name, kind, date_created, json.dumps(options), Status.QUEUED))
