@@ -130,3 +130,8 @@ def geometry_to_lonlat(geometry, crs: CRS):
 
     transformer = _transformer(CRS.from_user_input(crs), WGS84)
     return shapely.transform(geometry, lambda xy: np.column_stack(transformer.transform(xy[:, 0], xy[:, 1])))
+
+
+#: The CRS of a map that nothing places on the Earth (photos without GPS and no ground control).
+LOCAL_CRS = CRS.from_wkt('LOCAL_CS["aeromap local frame (not georeferenced)",LOCAL_DATUM["arbitrary",32767],'
+                         'UNIT["metre",1],AXIS["Easting",EAST],AXIS["Northing",NORTH]]')

@@ -313,12 +313,14 @@ FAR_FROM_THE_OTHERS_M = 20_000.0
 def far_from_the_others(photos: list[Photo]) -> tuple[list[Photo], list[Rejected]]:
     """The photos near the others and, rejected, those further than :data:`FAR_FROM_THE_OTHERS_M`
     from the median position (a photo of another site, or a bad fix). Positions in degrees; the
-    distance on a sphere of 6371 km, east by the cosine of the latitude."""
-    if len(photos) < 3:
+    distance on a sphere of 6371 km, east by the cosine of the latitude. Photos without a
+    position are kept (they are placed by their features)."""
+    tagged = [p for p in photos if p.has_gps]
+    if len(tagged) < 3:
         return photos, []
-    lat0, lon0 = statistics.median(p.lat for p in photos), statistics.median(p.lon for p in photos)
-    near, far = [], []
-    for p in photos:
+    lat0, lon0 = statistics.median(p.lat for p in tagged), statistics.median(p.lon for p in tagged)
+    near, far = [p for p in photos if not p.has_gps], []
+    for p in tagged:
         east = math.radians(p.lon - lon0) * math.cos(math.radians(lat0))
         away = 6_371_000.0 * math.hypot(math.radians(p.lat - lat0), east)
         if away <= FAR_FROM_THE_OTHERS_M:

@@ -23,13 +23,14 @@ from pathlib import Path
 import numpy as np
 from pyproj import CRS
 
-from aeromap.camera import load_cameras, save_cameras
+from aeromap.camera import Pose, load_cameras, save_cameras
+from aeromap.control import GCP_SIGMA_H, GCP_SIGMA_V, control_lonlat, read_gcp_list, to_site, with_geo_positions
 from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError, Interrupted, OutputError, ReconstructionError
 from aeromap.execute import Executor, SerialExecutor, make_executor
 from aeromap.files import atomic_path, disk_full
 from aeromap.frame import Frame, footprint, median_gsd, seen_frames
-from aeromap.geodesy import crs_name, site_crs
+from aeromap.geodesy import LOCAL_CRS, crs_name, site_crs
 from aeromap.mosaic import BlendConfig, blended_mosaic
 from aeromap.ortho import orthomosaic
 from aeromap.photos import Photo, Rejected, one_survey, scan
@@ -79,19 +80,30 @@ class MapConfig:
     blend: BlendConfig = BlendConfig()  # seamlines, gains and multiband blending (full mode)
     matching: DsmConfig = DsmConfig()   # the DSM from the photos (true mode without --dsm)
     write_dsm: bool = False             # full mode: also match and write dsm.tif (the mosaic stays on the DTM)
+    gcp: Path | None = None             # ground control: ODM's gcp_list.txt
+    checkpoints: frozenset[str] | str = frozenset()   # its points measured only ("all": each in turn)
+    gcp_accuracy: tuple[float, float] = (GCP_SIGMA_H, GCP_SIGMA_V)   # surveyed, horizontal and vertical, m
+    geo: Path | None = None             # photo positions beside the photos: ODM's geo.txt
     scheduler: str | None = None        # where per-photo work runs (see aeromap.execute)
     workers: int | None = None          # how many workers (default: all cores)
     resume: bool = False                # read back the stages a previous run finished
 
     def check(self) -> None:
         """Fail before any work if a named input file is missing or an option is out of range."""
-        for label, path in (("DEM", self.dem), ("DSM", self.dsm), ("cameras", self.cameras)):
+        for label, path in (("DEM", self.dem), ("DSM", self.dsm), ("cameras", self.cameras), ("GCP", self.gcp),
+                            ("geo.txt", self.geo)):
             if path is not None and not Path(path).is_file():
                 raise InputError(f"{path}: {label} file not found")
         if self.write_dsm and self.mode is Mode.QUICK:
             raise InputError("--write-dsm needs full mode (quick mode matches no photos)")
         if self.dsm is not None and self.mode is not Mode.TRUE:
             raise InputError("--dsm is for --mode true (an ordinary orthophoto over a DSM leaves ghosts)")
+        if (self.gcp or self.checkpoints) and (self.mode is Mode.QUICK or self.cameras is not None):
+            raise InputError("--gcp needs full or true mode from the photos (ground control enters the adjustment)")
+        if self.checkpoints and self.gcp is None:
+            raise InputError("--checkpoints needs --gcp FILE")
+        if not all(0 < v < np.inf for v in self.gcp_accuracy):
+            raise InputError(f"--gcp-accuracy must be two positive numbers of metres, got {self.gcp_accuracy}")
         if self.resolution is not None and not 0 < self.resolution < np.inf:
             raise InputError(f"--resolution must be positive, got {self.resolution}")
         for option, value in (("--ground-height", self.ground_height), ("--takeoff-height", self.takeoff_height)):
@@ -182,30 +194,41 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: None)
 
     with project.stage("photos") as info:
-        found = one_survey(scan(photos_dir, require_gps=True, progress=tick("photos")), Path(photos_dir))
+        by_features = config.mode is not Mode.QUICK and config.cameras is None   # photos without GPS too
+        found = one_survey(scan(photos_dir, require_gps=not by_features, progress=tick("photos")), Path(photos_dir))
         rejected = list(found.rejected)
-        info.update(read=len(found.photos), rejected=len(rejected))
-        if not found.photos:
-            raise InputError(f"{photos_dir}: none of the photos has a GPS position")
+        photos, accuracy = with_geo_positions(found.photos, config.geo) if config.geo else (found.photos, {})
+        info.update(read=len(found.photos), rejected=len(rejected), without_gps=sum(not p.has_gps for p in photos))
+        if not photos:
+            raise InputError(f"{photos_dir}: none of the photos has a GPS position" if not by_features else
+                             f"{photos_dir}: no photo can be read")
 
     with project.stage("poses") as info:
-        takeoff = config.takeoff_height if config.takeoff_height is not None else takeoff_height(found.photos)
+        takeoff = config.takeoff_height if config.takeoff_height is not None else takeoff_height(photos)
+        control_file = read_gcp_list(config.gcp, {p.name for p in photos}, *config.gcp_accuracy) if config.gcp else None
         if config.cameras is not None:
-            crs, frames = frames_from_file(found.photos, Path(config.cameras), rejected)
+            crs, frames = frames_from_file(photos, Path(config.cameras), rejected)
         else:
-            crs = site_crs([p.lat for p in found.photos], [p.lon for p in found.photos])
-            frames = frames_from_tags(found.photos, crs, takeoff, rejected)
+            crs = choose_crs(photos, control_file)
+            tagged = [p for p in photos if p.has_gps]
+            frames = frames_from_tags(tagged, crs, takeoff, rejected) + unplaced_frames(
+                [p for p in photos if not p.has_gps], rejected)
         if not frames:
             raise InputError(f"{photos_dir}: no photo could be placed ({len(rejected)} rejected)")
         info.update(frames=len(frames), source=str(config.cameras or "tags"))
+    control = to_site(control_file, crs, config.checkpoints) if control_file else None
+    if not any(p.has_gps for p in photos) and control is None and config.cameras is None:
+        log.warning("no photo has a GPS position and no ground control was given: the map is in a local frame, "
+                    "not georeferenced%s", "" if config.sfm.flight_height else ", and not to scale (give "
+                    "--flight-height METRES)")
     epsg = crs_name(crs)
-    inputs = stage_inputs(config, found.photos)
+    inputs = stage_inputs(config, photos)
 
     points, rms, fallback = None, None, None
     if config.mode is not Mode.QUICK and config.cameras is None:
-        priors = {p.name: Prior.of(p, config.sfm) for p in found.photos}
+        priors = {p.name: Prior.of(p, config.sfm, *accuracy.get(p.name, (None, None))) for p in photos if p.has_gps}
         frames, points, adjusted = _adjust(project, inputs["sfm"], frames, priors, config, executor, epsg, takeoff,
-                                           progress)
+                                           progress, control)
         rejected += [Rejected(r["image"], r["reason"]) for r in adjusted["rejected"]]
         rms, fallback = adjusted["reprojection_rms_px"], adjusted.get("fallback")
 
@@ -235,6 +258,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     return project.write_report({
         "mode": config.mode.value,
         "crs": epsg,
+        **_georeferencing(crs, project.stages.get("sfm", {}), control),
         "photos_total": len(found.photos) + len(found.rejected),
         "photos_used": len(used),
         "photos_rejected": [{"image": r.image, "reason": r.reason} for r in rejected],
@@ -248,15 +272,57 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     })
 
 
+def choose_crs(photos: list[Photo], control) -> CRS:
+    """The map's CRS: the ground control's when it is projected (a national grid, say), else the
+    UTM zone of the photos' GPS, else of the ground control; :data:`LOCAL_CRS` with neither."""
+    if control is not None and control.crs.is_projected:
+        return control.crs
+    tagged = [p for p in photos if p.has_gps]
+    if tagged:
+        return site_crs([p.lat for p in tagged], [p.lon for p in tagged])
+    if control is not None:
+        lon, lat = control_lonlat(control)
+        return site_crs(lat, lon)
+    return LOCAL_CRS
+
+
+def unplaced_frames(photos: list[Photo], rejected: list[Rejected]) -> list[Frame]:
+    """Frames of photos without GPS: their cameras from EXIF, a placeholder pose (looking down from
+    the origin) that the reconstruction replaces; photos without focal tags go to ``rejected``."""
+    frames = []
+    for p in photos:
+        try:
+            frames.append(Frame(p.name, p.path, p.camera(), Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])),
+                                f"{p.make} {p.model}".strip()))
+        except InputError as exc:
+            rejected.append(Rejected(p.name, str(exc)))
+    return frames
+
+
+def _georeferencing(crs: CRS, sfm: dict, control) -> dict:
+    """What places the map on the Earth, for the report: ``georeferenced``, ``note`` and ``control``."""
+    out: dict = {"georeferenced": crs != LOCAL_CRS}
+    if crs == LOCAL_CRS:
+        scale = "to the scale of --flight-height" if sfm.get("flight_height") else "NOT to scale (no --flight-height)"
+        out["note"] = (f"not georeferenced: no photo has a GPS position and no ground control was given; the map is "
+                       f"in a local frame, levelled on the sparse points, {scale}, north arbitrary")
+    if sfm.get("control"):
+        out["control"] = {"crs": crs_name(crs), **sfm["control"]}
+    return out
+
+
 def stage_inputs(config: MapConfig, photos: list[Photo]) -> dict[str, dict]:
     """What the result of each resumable stage depends on: options, input files (see
     :func:`~aeromap.project.file_signature`) and the digest of the stage before it, so that a
     change re-runs every stage from the first one it affects (:meth:`Project.finished`)."""
     stats = sorted((p.name, (st := p.path.stat()).st_size, st.st_mtime_ns) for p in photos)
     poses = {"photos": {"count": len(photos), "digest": digest({"photos": stats})},
-             "cameras": file_signature(config.cameras), "takeoff_height": config.takeoff_height}
+             "cameras": file_signature(config.cameras), "takeoff_height": config.takeoff_height,
+             "geo": file_signature(config.geo)}
     adjusted = config.mode is not Mode.QUICK and config.cameras is None
-    sfm = {"after": digest(poses), "sfm": asdict(config.sfm)}
+    sfm = {"after": digest(poses), "sfm": asdict(config.sfm), "gcp": file_signature(config.gcp),
+           "checkpoints": sorted(config.checkpoints) if config.checkpoints != "all" else "all",
+           "gcp_accuracy": list(config.gcp_accuracy)}
     terrain = {"after": digest(sfm if adjusted else poses), "dem": file_signature(config.dem),
                "ground_height": config.ground_height,
                # a fitted DTM's cells follow the points; a DEM or plane is written at the output's
@@ -271,7 +337,7 @@ def stage_inputs(config: MapConfig, photos: list[Photo]) -> dict[str, dict]:
 
 def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[str, Prior], config: MapConfig,
             executor: Executor, epsg: str, takeoff: float | None,
-            progress: Progress | None) -> tuple[list[Frame], np.ndarray | None, dict]:
+            progress: Progress | None, control=None) -> tuple[list[Frame], np.ndarray | None, dict]:
     """The ``sfm`` stage: the adjusted frames, sparse points (3, N) and the stage's report; or,
     when the reconstruction fails or is not trusted (:func:`~aeromap.trust.distrust`), the
     frames from the tags and no points, the reason in the report's ``fallback``."""
@@ -283,22 +349,27 @@ def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[st
     with project.stage("sfm", inputs) as info:
         try:
             rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
-                              progress=progress)
+                              progress=progress, control=control)
         except ReconstructionError as exc:
+            if len(priors) < len(frames):
+                raise InputError(f"{exc}; photos without GPS cannot be placed by their tags") from exc
             reason = str(exc)
         else:
             info.update(rec.report)
-            tagged = {f.name: f for f in frames}
-            sigma = (float(np.median([p.sigma_h for p in priors.values()])),
-                     float(np.median([p.sigma_v for p in priors.values()])))
-            reason = distrust(rec.frames, tagged, rec.xyz, sigma, takeoff)
+            tagged = {f.name: f for f in frames if f.name in priors}
+            placed = [f for f in rec.frames if f.name in tagged]
+            reason = None                          # ground control is judged by its residuals instead
+            if control is None and placed:
+                sigma = (float(np.median([p.sigma_h for p in priors.values()])),
+                         float(np.median([p.sigma_v for p in priors.values()])))
+                reason = distrust(placed, tagged, rec.xyz, sigma, takeoff)
         if reason:
             log.warning("full mode: the reconstruction is not used (%s): every photo is placed by its GPS/IMU "
                         "tags, as in quick mode", reason)
             info.update(fallback=reason, rejected=[], reprojection_rms_px=None)
             chosen, points = frames, None
         else:
-            chosen, points = _with_lost_pieces(rec, frames, info), rec.xyz
+            chosen, points = _with_lost_pieces(rec, [f for f in frames if f.name in priors], info), rec.xyz
             with atomic_path(project.points) as tmp, open(tmp, "wb") as fh:
                 np.save(fh, points)
         save_cameras(project.cameras, epsg, [(f.name, f.camera, f.pose) for f in chosen])

@@ -30,6 +30,7 @@ from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor
 from aeromap.frame import Frame, footprint
+from aeromap.georef import Control, georeference, level_block
 from aeromap.steps import StepTimes
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,7 @@ class SfmConfig:
     attitude_sigma: float = 2.0     # gimbal/IMU angles, degrees
     max_error_px: float = 1.5       # observations farther than this from their point are outliers
     refine_focal: bool = False      # self-calibrate the focal length too (needs relief or obliques)
+    flight_height: float | None = None   # photos without GPS or control: their height above the ground, m
 
 
 @dataclass(frozen=True)
@@ -73,10 +75,17 @@ class Prior:
     sigma_v: float
     sigma_attitude: float | None
 
+    @property
+    def covariance(self) -> np.ndarray:
+        """Of the position (3, 3), m²."""
+        return np.diag([self.sigma_h ** 2, self.sigma_h ** 2, self.sigma_v ** 2])
+
     @classmethod
-    def of(cls, photo, config: SfmConfig) -> Prior:
-        """The prior of a :class:`~aeromap.photos.Photo`: barometric heights where it has them."""
-        return cls(config.gps_sigma_h, config.baro_sigma if photo.relative_alt is not None else config.gps_sigma_v,
+    def of(cls, photo, config: SfmConfig, sigma_h: float | None = None, sigma_v: float | None = None) -> Prior:
+        """The prior of a :class:`~aeromap.photos.Photo`: barometric heights where it has them;
+        ``sigma_h``, ``sigma_v`` the accuracy its position is given with (``geo.txt``), if any."""
+        vertical = config.baro_sigma if photo.relative_alt is not None else config.gps_sigma_v
+        return cls(sigma_h or config.gps_sigma_h, sigma_v or vertical,
                    config.attitude_sigma if photo.gimbal is not None else None)
 
 
@@ -164,6 +173,38 @@ def select_pairs(frames: list[Frame], neighbours: int, ground: float | None) -> 
     return sorted(pairs)
 
 
+#: Up to this many photos, every pair is tried when pairs come from features (no GPS).
+EXHAUSTIVE_PHOTOS = 40
+
+#: Descriptors per photo (the largest-scale ones) that vote for a photo's neighbours.
+VOTING_DESCRIPTORS = 400
+
+
+def feature_pairs(descriptors: list[np.ndarray], neighbours: int) -> set[tuple[int, int]]:
+    """Pairs (i < j) found by the photos' features alone: every pair of a small set, else each
+    photo with the ``neighbours`` photos owning most of its descriptors' nearest neighbours (a
+    FLANN index over every photo's :data:`VOTING_DESCRIPTORS` largest-scale descriptors (N, 128);
+    linear in the photo count, unlike trying every pair)."""
+    n = len(descriptors)
+    if n <= EXHAUSTIVE_PHOTOS:
+        return {(i, j) for i in range(n) for j in range(i + 1, n)}
+    kept = [d[:VOTING_DESCRIPTORS] for d in descriptors]
+    data = np.ascontiguousarray(np.vstack(kept), np.float32)
+    owner = np.repeat(np.arange(n), [len(d) for d in kept])
+    index = cv2.flann_Index(data, {"algorithm": 1, "trees": 4})          # randomised kd-trees
+    nearest, _ = index.knnSearch(data, 6, params={"checks": 64})
+    votes = np.zeros((n, n), np.int32)
+    np.add.at(votes, (np.repeat(owner, nearest.shape[1]), owner[nearest.ravel()]), 1)
+    np.fill_diagonal(votes, 0)
+    votes += votes.T
+    pairs = set()
+    for i in range(n):
+        for j in np.argsort(-votes[i], kind="stable")[:neighbours]:
+            if votes[i, j] > 0:
+                pairs.add((min(i, int(j)), max(i, int(j))))
+    return pairs
+
+
 def _overlap(a: tuple, b: tuple) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
@@ -208,11 +249,10 @@ class Database:
             frame.rig_id = rig_id
             frame.add_data_id(data)
             self.db.write_frame(frame)
-            prior = priors[f.name]
-            self.db.write_pose_prior(pycolmap.PosePrior(
-                position=f.pose.C - origin,
-                position_covariance=np.diag([prior.sigma_h ** 2, prior.sigma_h ** 2, prior.sigma_v ** 2]),
-                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN, corr_data_id=data))
+            if f.name in priors:                   # photos without GPS have none
+                self.db.write_pose_prior(pycolmap.PosePrior(
+                    position=f.pose.C - origin, position_covariance=priors[f.name].covariance,
+                    coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN, corr_data_id=data))
             ids[f.name] = image_id
         return ids
 
@@ -242,17 +282,21 @@ class Database:
 
 def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, config: SfmConfig = SfmConfig(),
                 executor=None, ground: float | None = None,
-                progress: Callable[[str, int, int], None] | None = None) -> Reconstruction:
+                progress: Callable[[str, int, int], None] | None = None,
+                control: Control | None = None) -> Reconstruction:
     """Tie points, incremental mapping and the final adjustment of ``frames`` (poses from tags,
     ``priors`` their accuracy by photo name); the result is put on the datum that the tagged
-    positions and attitudes give together (:func:`fuse_datum`).
+    positions and attitudes give together (:func:`fuse_datum`), or on the ground ``control``.
 
-    Work is kept in ``workdir`` (``database.db``, ``sparse/``): a run that stops resumes from the
-    photos whose features are stored and from a finished mapping. Photos that match nothing or
-    cannot be registered are reported, not fatal; fewer than two registered photos is.
+    Photos without a prior (no GPS; their frame's pose is a placeholder) are paired by their
+    features alone (:func:`feature_pairs`) and placed by the block. Work is kept in ``workdir``
+    (``database.db``, ``sparse/``): a run that stops resumes from the photos whose features are
+    stored and from a finished mapping. Photos that match nothing or cannot be registered are
+    reported, not fatal; fewer than two registered photos is.
     """
     workdir.mkdir(parents=True, exist_ok=True)
-    origin = np.round(np.mean([f.pose.C for f in frames], axis=0))
+    tagged = [f for f in frames if f.name in priors]
+    origin = block_origin(tagged, control)
     tick = (lambda stage: (lambda i, n: progress(stage, i, n))) if progress else (lambda stage: _ignore)
     steps = StepTimes()
     db = Database(workdir / "database.db")
@@ -261,24 +305,58 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
         with steps("features"):
             _extract(db, frames, ids, config, executor, tick("features"))
         with steps("matching"):
-            pairs = select_pairs(frames, config.neighbours, ground)
+            pairs = _pairs(db, frames, tagged, ids, config, ground)
             matched = _match(db, frames, pairs, workdir, tick("matching"))
         gps = db.pose_priors()
     finally:
         db.close()
     with steps("mapping"):
-        rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"))
+        rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"), use_priors=bool(tagged))
+    by_name = {f.name: f for f in frames}
     with steps("adjustment"):
-        adjustment = adjust(rec, gps, config)
-        by_name = {f.name: f for f in frames}
-        adjusted = to_frames(rec, by_name, origin)
-        xyz = sparse_points(rec, origin)
-        adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
+        if control is not None:
+            positions = {ids[f.name]: (f.pose.C - origin, priors[f.name].covariance) for f in tagged}
+            adjustment, control_report = georeference(rec, control, origin, positions, config.max_error_px,
+                                                      config.refine_focal)
+            adjustment["reprojection_rms_px"] = _rms(_residuals(rec))
+            adjusted, xyz, turned = to_frames(rec, by_name, origin), sparse_points(rec, origin), 0.0
+        else:
+            adjustment, control_report = adjust(rec, gps, config), None
+            if not tagged:                         # nothing places the block: level it, to scale if told
+                adjustment["flight_height"] = level_block(rec, config.flight_height)
+            adjusted, xyz = to_frames(rec, by_name, origin), sparse_points(rec, origin)
+            if tagged:
+                adjusted, xyz, turned = place_on_datum(adjusted, xyz, by_name, priors)
+            else:
+                turned = 0.0
     report = {"pairs": len(pairs), "registered": len(adjusted), "cameras": len(rec.cameras), "points": int(xyz.shape[1]),
-              **adjustment, **gps_residuals(adjusted, by_name), "datum_rotation_deg": round(turned, 4),
+              **adjustment, **gps_residuals([f for f in adjusted if f.name in priors], by_name),
+              "datum_rotation_deg": round(turned, 4),
               "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()}),
-              "steps_s": steps.report()}
+              **photo_figures(rec, adjusted, {n: by_name[n] for n in priors if n in by_name}),
+              **({"control": control_report} if control_report else {}), "steps_s": steps.report()}
     return Reconstruction(adjusted, xyz, report)
+
+
+def block_origin(tagged: list[Frame], control: Control | None) -> np.ndarray:
+    """The local frame's origin (site CRS, rounded to metres): the tagged photos' mean position,
+    else the ground control's, else the CRS's origin."""
+    if tagged:
+        return np.round(np.mean([f.pose.C for f in tagged], axis=0))
+    if control is not None and control.points:
+        return np.round(np.mean([xyz for _, xyz, _ in control.points], axis=0))
+    return np.zeros(3)
+
+
+def _pairs(db: Database, frames: list[Frame], tagged: list[Frame], ids: dict[str, int], config: SfmConfig,
+           ground: float | None) -> list[tuple[int, int]]:
+    """The GPS neighbours of the tagged photos and, when some photos have no GPS, the pairs their
+    features suggest (indices into ``frames``)."""
+    index = {f.name: k for k, f in enumerate(frames)}
+    pairs = {(index[tagged[i].name], index[tagged[j].name]) for i, j in select_pairs(tagged, config.neighbours, ground)}
+    if len(tagged) < len(frames):
+        pairs |= feature_pairs([db.db.read_descriptors(ids[f.name]).data for f in frames], 2 * config.neighbours)
+    return sorted((min(i, j), max(i, j)) for i, j in pairs)
 
 
 def _prepare(db: Database, frames: list[Frame], origin: np.ndarray, priors: dict[str, Prior]) -> dict[str, int]:
@@ -327,14 +405,15 @@ def _match(db: Database, frames: list[Frame], pairs: list[tuple[int, int]], work
     return db.verified_pairs()
 
 
-def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress) -> pycolmap.Reconstruction:
-    """COLMAP's incremental mapper with GPS priors, intrinsics held (once; kept in ``sparse/``);
-    ``progress`` counts the photos registered."""
+def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress,
+         use_priors: bool = True) -> pycolmap.Reconstruction:
+    """COLMAP's incremental mapper with the GPS priors (``use_priors``), intrinsics held (once;
+    kept in ``sparse/``); ``progress`` counts the photos registered."""
     model = workdir / "sparse" / "model"
     if not (model / "images.bin").exists():
         shutil.rmtree(workdir / "sparse", ignore_errors=True)
         options = pycolmap.IncrementalPipelineOptions()
-        options.use_prior_position = True
+        options.use_prior_position = use_priors
         options.use_robust_loss_on_prior_position = True
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
@@ -379,7 +458,11 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dic
             options, pycolmap.PosePriorBundleAdjustmentOptions(), bundle, priors, rec).solve()
     return {"observations": rec.compute_num_observations(),
             "observations_dropped": observations - rec.compute_num_observations(),
-            "reprojection_rms_px": round(float(np.sqrt(np.mean(np.square(_residuals(rec))))), 4)}
+            "reprojection_rms_px": _rms(_residuals(rec))}
+
+
+def _rms(errors: np.ndarray) -> float:
+    return round(float(np.sqrt(np.mean(np.square(errors)))), 4) if len(errors) else 0.0
 
 
 # -------------------------------------------------------------------------------------- datum
@@ -526,15 +609,40 @@ def _observations(rec: pycolmap.Reconstruction) -> Iterable[tuple[pycolmap.Image
 
 
 def _residuals(rec: pycolmap.Reconstruction) -> np.ndarray:
-    """Reprojection errors of every observation (pixels of the photos as decoded, EXIF orientation applied), through
-    aeromap's camera model, so the conversion from COLMAP is checked too."""
+    """Reprojection errors of every observation (pixels), all photos together."""
+    errors = list(image_residuals(rec).values())
+    return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def image_residuals(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    """Reprojection errors (M,) of each registered photo's observations, by name (pixels of the
+    photos as decoded, EXIF orientation applied), through aeromap's camera model, so the
+    conversion from COLMAP is checked too."""
     cameras = {cid: to_camera(cam) for cid, cam in rec.cameras.items()}
-    errors = []
+    errors = {}
     for image, ji, point_ids in _observations(rec):
         xyz = np.array([rec.points3D[i].xyz for i in point_ids]).T
         predicted = cameras[image.camera_id].project(xyz, _pose(image, np.zeros(3)))
-        errors.append(np.hypot(*(predicted - (ji - COLMAP_SHIFT))))
-    return np.concatenate(errors) if errors else np.zeros(0)
+        errors[image.name] = np.hypot(*(predicted - (ji - COLMAP_SHIFT)))
+    return errors
+
+
+#: Bins of the reprojection errors' histogram in the report, pixels.
+HISTOGRAM_EDGES = np.round(np.arange(0, 3.01, 0.1), 2)
+
+
+def photo_figures(rec: pycolmap.Reconstruction, adjusted: list[Frame], tagged: dict[str, Frame]) -> dict:
+    """Per photo: reprojection RMS, observations and the adjusted centre minus its GPS position
+    (m, None without GPS); and the histogram of every reprojection error (the last bin takes all
+    beyond)."""
+    errors = image_residuals(rec)
+    photos = [{"image": f.name, "reprojection_rms_px": _rms(errors.get(f.name, np.zeros(0))),
+               "observations": int(len(errors.get(f.name, ()))),
+               "gps_residual_m": [round(float(v), 3) for v in f.pose.C - tagged[f.name].pose.C]
+               if f.name in tagged else None} for f in adjusted]
+    every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
+    counts, _ = np.histogram(np.minimum(every, HISTOGRAM_EDGES[-1] - 1e-9), HISTOGRAM_EDGES)
+    return {"photos": photos, "residual_histogram": {"edges": HISTOGRAM_EDGES.tolist(), "counts": counts.tolist()}}
 
 
 def sparse_points(rec: pycolmap.Reconstruction, origin: np.ndarray) -> np.ndarray:

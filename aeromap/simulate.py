@@ -59,6 +59,11 @@ class SurveySpec:
     texture_res: float = 0.04          # true orthophoto resolution
     dsm_res: float = 0.25
     gps_sigma: float = 1.5             # tag noise: horizontal and vertical GPS error
+    gps_sigma_v: float | None = None   # vertical GPS error if not gps_sigma
+    gps_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)   # a constant error of every tag (E, N, up)
+    gps_tags: bool = True              # False: photos without GPS and XMP (a kite's, a balloon's)
+    gcps: int = 0                      # ground control targets painted and clicked: gcp_list.txt
+    click_sigma: float = 0.7           # their click noise, pixels
     baro_sigma: float = 0.3            # tag noise: relative (barometric) altitude
     angle_sigma: float = 1.5           # tag noise: gimbal yaw, pitch, roll
     noise_dn: float = 2.0              # image noise, digital numbers
@@ -314,7 +319,8 @@ def plan_shots(spec: SurveySpec, crs, stations: np.ndarray, takeoff_z: float, rn
         gamma = grid_convergence(crs, float(lat[0]), float(lon[0]))
         attitude = (heading + rng.normal(0, 2.0), -90.0 + rng.normal(0, 1.0), rng.normal(0, 1.0))
         pose = Pose(true_c, ypr_to_R_wc(*attitude, convergence=gamma))
-        tag_c = true_c + rng.normal(0, spec.gps_sigma, 3)
+        sigma_v = spec.gps_sigma if spec.gps_sigma_v is None else spec.gps_sigma_v
+        tag_c = true_c + rng.normal(0, [spec.gps_sigma, spec.gps_sigma, sigma_v], 3) + np.array(spec.gps_bias)
         tag_lat, tag_lon, _ = world_to_lla(crs, tag_c[:, None])
         tag_att = tuple(float(a + rng.normal(0, spec.angle_sigma)) for a in attitude)
         shots.append(Shot(
@@ -454,6 +460,9 @@ def write_photo(path: Path, image: np.ndarray, shot: Shot, spec: SurveySpec) -> 
     sub[36867] = exif[306]
     sub[37386] = 4.8
     sub[41989] = spec.focal_35mm
+    if not spec.gps_tags:
+        Image.fromarray(image).save(path, "JPEG", quality=92, exif=exif)
+        return
     gps = exif.get_ifd(0x8825)
     gps[1], gps[2] = ("N" if shot.tag_lat >= 0 else "S"), _dms(shot.tag_lat)
     gps[3], gps[4] = ("E" if shot.tag_lon >= 0 else "W"), _dms(shot.tag_lon)
@@ -491,6 +500,7 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
     takeoff_z = float(_sample_heights(scene, stations[0, 0], stations[0, 1]))
     shots = plan_shots(spec, crs, stations, takeoff_z, rng)
     camera = spec.camera
+    targets = place_targets(scene, stations, spec) if spec.gcps else []
     dirs = pixel_rays(camera)
     for i, shot in enumerate(shots):
         image = render(scene, camera, shot.pose, rng.uniform(0.85, 1.15), rng.uniform(0.15, 0.35),
@@ -499,6 +509,8 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
         if progress:
             progress(i + 1, len(shots))
     epsg = crs_name(crs)
+    if targets:
+        write_gcp_list(out, epsg, targets, shots, scene, spec)
     save_cameras(out / "truth" / "poses.json", epsg, [(s.name, camera, s.pose) for s in shots])
     write_heights(out / "truth" / "dsm.tif", scene.dsm, scene.dsm_grid)
     write_heights(out / "truth" / "dtm.tif", scene.dtm, scene.dsm_grid)
@@ -516,3 +528,85 @@ def _sample_heights(scene: Scene, e: float, n: float) -> float:
     r = int((g.top - n) / g.res)
     c = int((e - g.left) / g.res)
     return float(scene.dtm[min(max(r, 0), g.shape[0] - 1), min(max(c, 0), g.shape[1] - 1)])
+
+
+# ----------------------------------------------------------------------------- ground control
+
+#: Side of a painted ground control target (m): a 2 × 2 checker whose centre is the point.
+TARGET_SIZE = 0.8
+#: How many photos each target is clicked in (those that see it nearest their centre).
+CLICKS_PER_TARGET = 6
+
+
+def place_targets(scene: Scene, stations: np.ndarray, spec: SurveySpec) -> list[np.ndarray]:
+    """``spec.gcps`` points (3,) on open ground spread over the flight's area (a jittered grid),
+    each painted into the scene's texture as a black and white checker."""
+    rng = np.random.default_rng(spec.seed + 7)               # its own stream: the photos' noise stays
+    (e0, n0), (e1, n1) = stations[:, :2].min(axis=0), stations[:, :2].max(axis=0)
+    cols = max(1, round(math.sqrt(spec.gcps * (e1 - e0 + 1) / (n1 - n0 + 1))))
+    rows = math.ceil(spec.gcps / cols)
+    targets = []
+    for k in range(spec.gcps):
+        r, c = divmod(k, cols)
+        for _ in range(50):                                   # somewhere open in the cell
+            e = e0 + (c + rng.uniform(0.2, 0.8)) * (e1 - e0) / cols
+            n = n0 + (r + rng.uniform(0.2, 0.8)) * (n1 - n0) / rows
+            if _open_ground(scene, e, n, 2.0):
+                break
+        e, n = _paint_target(scene, e, n)
+        targets.append(np.array([e, n, _surface_height(scene, e, n)]))
+    return targets
+
+
+def _open_ground(scene: Scene, e: float, n: float, radius: float) -> bool:
+    win = _around(scene.dsm_grid, e, n, radius)
+    return bool(np.all(scene.dsm[win] - scene.dtm[win] < 0.05))
+
+
+def _paint_target(scene: Scene, e: float, n: float) -> tuple[float, float]:
+    """Paint a target near ``(e, n)``; returns its centre, on a texture pixel corner."""
+    g = scene.texture_grid
+    half = int(round(TARGET_SIZE / 2 / g.res))
+    r, c = int(round((g.top - n) / g.res)), int(round((e - g.left) / g.res))
+    rows, cols = np.mgrid[-half:half, -half:half]
+    white = (rows < 0) == (cols < 0)
+    scene.texture[r - half:r + half, c - half:c + half] = np.where(white[..., None], 245, 15).astype(np.uint8)
+    return g.left + c * g.res, g.top - r * g.res
+
+
+def _visible(scene: Scene, xyz: np.ndarray, C: np.ndarray) -> bool:
+    """No surface of the DSM between the point (just above it) and the camera centre."""
+    for t in np.linspace(0.02, 0.98, 60):
+        e, n, z = xyz + 0.05 * np.array([0, 0, 1]) + t * (C - xyz)
+        if _surface_height(scene, e, n) > z:
+            return False
+    return True
+
+
+def write_gcp_list(out: Path, epsg: str, targets: list[np.ndarray], shots: list[Shot], scene: Scene,
+                   spec: SurveySpec) -> None:
+    """``OUT/gcp_list.txt`` in ODM's form (the clicks: true projections from the photo's top-left
+    corner plus ``spec.click_sigma`` of noise) and ``truth/gcps.json`` (the true points)."""
+    rng = np.random.default_rng(spec.seed + 11)
+    camera = spec.camera
+    lines, truth = [epsg], []
+    for k, xyz in enumerate(targets):
+        name = f"GCP{k + 1:02d}"
+        seen = []
+        for shot in shots:
+            ji = camera.project(xyz[:, None], shot.pose)[:, 0]
+            inside = 15 <= ji[0] <= camera.width - 16 and 15 <= ji[1] <= camera.height - 16
+            if inside and shot.pose.to_camera(xyz[:, None])[2, 0] > 0 and _visible(scene, xyz, shot.pose.C):
+                seen.append((float(np.hypot(*(ji - [camera.cx, camera.cy]))), shot.name, ji))
+        for _, image, ji in sorted(seen)[:CLICKS_PER_TARGET]:
+            x, y = ji + 0.5 + rng.normal(0, spec.click_sigma, 2)      # OpenCV centres → the corner
+            lines.append(f"{xyz[0]:.3f} {xyz[1]:.3f} {xyz[2]:.3f} {x:.2f} {y:.2f} {image} {name}")
+        truth.append({"name": name, "xyz": [round(float(v), 4) for v in xyz], "photos": len(seen)})
+    (out / "gcp_list.txt").write_text("\n".join(lines) + "\n")
+    (out / "truth" / "gcps.json").write_text(json.dumps(truth, indent=1))
+
+
+def _surface_height(scene: Scene, e: float, n: float) -> float:
+    """The DSM at ``(e, n)``, interpolated as the ray-caster does."""
+    g = scene.dsm_grid
+    return float(_bilinear(scene.dsm, (g.top - n) / g.res - 0.5, (e - g.left) / g.res - 0.5))
