@@ -320,6 +320,23 @@ def _summarise(report: dict, out: Path) -> None:
                    f"{occ['unseen_area_m2']:.1f} m² in {occ['unseen_regions']} places seen by none (left no-data)")
 
 
+@main.command("report")
+@click.argument("out", type=click.Path(path_type=Path))
+@friendly_errors
+def report_command(out: Path) -> None:
+    """Rebuild OUT/report.html, the quality report of the finished map in OUT.
+
+    \b
+    One self-contained page (pictures inline; opens offline): the orthophoto with the
+    cameras' and the ground control's residuals, overlap, reprojection errors, terrain,
+    ground control, rejected photos, time and memory of each stage.
+    Example:  aeromap report flight1_map && xdg-open flight1_map/report.html
+    """
+    from aeromap.quality_report import write_report_html
+
+    click.echo(f"wrote {write_report_html(out)}")
+
+
 @main.command()
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
