@@ -210,13 +210,22 @@ def sort_command(src: Path, dest: Path, plots: Path | None, gap_s: float, move: 
 @click.option("--buildings", default=14, show_default=True, help="How many buildings.")
 @click.option("--building-height", nargs=2, type=float, default=(4.0, 10.0), show_default=True,
               help="Their heights are drawn between MIN and MAX metres (e.g. 15 30 for a town).")
+@click.option("--photo-size", nargs=2, type=int, default=(1600, 1200), show_default=True, help="Photo W H, pixels.")
+@click.option("--gps-noise", nargs=2, type=float, default=(1.5, 1.5), show_default=True,
+              help="GPS tag noise, horizontal and vertical, m (1 sigma).")
+@click.option("--gcps", default=0, show_default=True,
+              help="Paint N ground control targets and write OUT/gcp_list.txt (clicks with 0.7 px noise).")
+@click.option("--no-gps", is_flag=True, help="Photos without GPS (or any XMP): a kite's, a balloon's.")
 @friendly_errors
 def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: float, buildings: int,
-             building_height: tuple[float, float]) -> None:
+             building_height: tuple[float, float], photo_size: tuple[int, int], gps_noise: tuple[float, float],
+             gcps: int, no_gps: bool) -> None:
     """Render a synthetic survey with exact truth into OUT (images/ and truth/).
 
     \b
     Examples:  aeromap simulate sim/ --seed 3 && aeromap map sim/images -o sim/map
+               aeromap simulate kite/ --no-gps --gcps 8 &&
+               aeromap map kite/images -o kite/map --gcp kite/gcp_list.txt --checkpoints GCP02,GCP05
                aeromap simulate town/ --building-height 15 30 &&
                aeromap map town/images -o town/map --mode true --dsm town/truth/dsm.tif
     """
@@ -224,7 +233,9 @@ def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: f
     from aeromap.simulate import simulate as run
 
     spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude,
-                      buildings=buildings, building_height=building_height)
+                      buildings=buildings, building_height=building_height, image_width=photo_size[0],
+                      image_height=photo_size[1], gps_sigma=gps_noise[0], gps_sigma_v=gps_noise[1], gcps=gcps,
+                      gps_tags=not no_gps)
     with StageProgress() as bars:
         summary = run(out, spec, progress=lambda i, n: bars("render", i, n))
     click.echo(f"{summary['photos']} photos in {out / 'images'}, truth in {out / 'truth'}")
@@ -273,6 +284,17 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
                    "altitude (default: GPS altitude − relative altitude, often tens of metres off on DJI drones).")
 @click.option("--cameras", type=click.Path(path_type=Path),
               help="Poses and cameras from a cameras.json, or ODM/OpenSfM's reconstruction.json.")
+@click.option("--gcp", type=click.Path(path_type=Path),
+              help="Ground control: ODM's gcp_list.txt (line 1 the CRS, then x y z pixel_x pixel_y image [name]). "
+                   "The map is in its CRS when it is projected.")
+@click.option("--checkpoints", help="Names of --gcp points to measure instead of adjusting on (NAME,NAME,…), or "
+                                    "'all': each point measured with the others as GCPs.")
+@click.option("--gcp-accuracy", nargs=2, type=float, default=(0.02, 0.05), show_default=True,
+              help="The points' surveyed accuracy, horizontal and vertical, m.")
+@click.option("--geo", type=click.Path(path_type=Path),
+              help="Photo positions from ODM's geo.txt (image x y [z] [omega phi kappa] [h v accuracy]).")
+@click.option("--flight-height", type=float,
+              help="Photos without GPS or ground control: their height above the ground, m (sets the scale).")
 @click.option("--resume", is_flag=True, help="Keep the stages a previous run into OUT finished.")
 @click.option("--scheduler", help="Where per-photo work runs: local (a process pool, the default), "
                                   "serial, dask, or a Dask scheduler address (tcp://host:8786).")
@@ -281,13 +303,15 @@ def simulate_panel(out: Path, seed: int, display: str, motion: str, n_digits: in
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @friendly_errors
 def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, write_dsm: bool, ground_height,
-                takeoff_height, cameras, resume: bool, scheduler, workers, quiet: bool) -> None:
+                takeoff_height, cameras, gcp, checkpoints, gcp_accuracy, geo, flight_height, resume: bool, scheduler,
+                workers, quiet: bool) -> None:
     """Map the photos in PHOTOS_DIR into an orthophoto in OUT.
 
     \b
-    Writes orthophoto.tif (COG, RGBA), dtm.tif, cameras.json and report.json
+    Writes orthophoto.tif (COG, RGBA), dtm.tif, cameras.json, report.json and report.html
     (and dsm.tif in true mode; the report says how much of the ground the DSM hid).
     Examples:  aeromap map flight1/ -o flight1_map --resolution 0.05
+               aeromap map site/ -o site_map --gcp site/gcp_list.txt --checkpoints CP1,CP2
                aeromap map town/ -o town_true --mode true          (DSM matched from the photos)
                aeromap map flight1/ -o flight1_map --resume       (after a stop)
                aeromap map flight1/ -o flight1_map --scheduler tcp://10.0.0.5:8786
@@ -296,9 +320,13 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, wr
 
     if workers is not None and scheduler is None:
         scheduler = "dask"
+    from aeromap.sfm import SfmConfig
+
+    chosen = checkpoints if checkpoints == "all" else frozenset(filter(None, (checkpoints or "").split(",")))
     config = MapConfig(mode=Mode(mode), resolution=resolution, dem=dem, dsm=dsm, write_dsm=write_dsm,
                        ground_height=ground_height, takeoff_height=takeoff_height, cameras=cameras, resume=resume,
-                       scheduler=scheduler, workers=workers)
+                       gcp=gcp, checkpoints=chosen, gcp_accuracy=gcp_accuracy, geo=geo,
+                       sfm=SfmConfig(flight_height=flight_height), scheduler=scheduler, workers=workers)
     with StageProgress(not quiet) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)
@@ -314,6 +342,14 @@ def _summarise(report: dict, out: Path) -> None:
     rejected = [Rejected(item["image"], item["reason"]) for item in report["photos_rejected"]]
     for line in rejection_lines(rejected, report["photos_total"]):
         click.echo(f"  {line}")
+    if "note" in report:
+        click.echo(report["note"])
+    for role, figures in report.get("control", {}).get("rmse_m", {}).items():
+        if figures.get("count"):
+            click.echo(f"{'check points' if role == 'check' else 'GCPs'}: RMSE {figures['horizontal']:.3f} m "
+                       f"horizontal, {figures['z']:.3f} m vertical ({figures['count']} points)")
+    if (out / "report.html").is_file():
+        click.echo(f"quality report: {out / 'report.html'}")
     if "occlusion" in report:
         occ = report["occlusion"]
         click.echo(f"occlusion: {occ['occluded_area_m2']:.1f} m² hidden from some photos; "

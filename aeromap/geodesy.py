@@ -133,5 +133,6 @@ def geometry_to_lonlat(geometry, crs: CRS):
 
 
 #: The CRS of a map that nothing places on the Earth (photos without GPS and no ground control).
-LOCAL_CRS = CRS.from_wkt('LOCAL_CS["aeromap local frame (not georeferenced)",LOCAL_DATUM["arbitrary",32767],'
-                         'UNIT["metre",1],AXIS["Easting",EAST],AXIS["Northing",NORTH]]')
+#: Written as GDAL writes it back (no datum), so that a raster read again is in the same CRS.
+LOCAL_CRS = CRS.from_wkt('LOCAL_CS["aeromap local frame (not georeferenced)",UNIT["metre",1,AUTHORITY["EPSG","9001"]],'
+                         'AXIS["Easting",EAST],AXIS["Northing",NORTH]]')

@@ -143,7 +143,9 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
     project = Project(out, resume=config.resume)
     try:
         with _executor(config) as executor:
-            return _run_stages(project, photos_dir, config, executor, progress)
+            report = _run_stages(project, photos_dir, config, executor, progress)
+        _write_quality_page(project.root)
+        return report
     except KeyboardInterrupt:
         message = f"interrupted in stage {project.current or 'photos'}"
         raise Interrupted(_record_failure(project, message, "run the same command with --resume to go on")) from None
@@ -158,6 +160,16 @@ def run_map(photos_dir, out, config: MapConfig = MapConfig(), progress: Progress
             raise
         raise OutputError(_record_failure(project, f"{project.root}: no space left on the device ({exc})",
                                           "free some space and run the same command with --resume")) from exc
+
+
+def _write_quality_page(out: Path) -> None:
+    """``report.html``; a failure there is said, and the map stays."""
+    from aeromap.quality_report import write_report_html
+
+    try:
+        write_report_html(out)
+    except (AeromapError, OSError, ValueError) as exc:
+        log.warning("report.html not written: %s", exc)
 
 
 def check_output_folder(photos_dir, out) -> None:

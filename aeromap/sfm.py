@@ -353,7 +353,8 @@ def _pairs(db: Database, frames: list[Frame], tagged: list[Frame], ids: dict[str
     """The GPS neighbours of the tagged photos and, when some photos have no GPS, the pairs their
     features suggest (indices into ``frames``)."""
     index = {f.name: k for k, f in enumerate(frames)}
-    pairs = {(index[tagged[i].name], index[tagged[j].name]) for i, j in select_pairs(tagged, config.neighbours, ground)}
+    pairs = {(index[tagged[i].name], index[tagged[j].name])
+             for i, j in (select_pairs(tagged, config.neighbours, ground) if tagged else [])}
     if len(tagged) < len(frames):
         pairs |= feature_pairs([db.db.read_descriptors(ids[f.name]).data for f in frames], 2 * config.neighbours)
     return sorted((min(i, j), max(i, j)) for i, j in pairs)
