@@ -118,6 +118,22 @@ def serve(out: str, url: str, uuid: str) -> None:
     playwright.stop()
 
 
+def report(out: str, html: str) -> None:
+    """The top of a quality report (header and overview) beside its ground-control tables."""
+    playwright, page = _browser(1100, 1400)
+    page.goto(Path(html).resolve().as_uri())
+    top = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)[:1330]
+    tables = page.locator("#control").screenshot(), page.locator("#rmse").screenshot()
+    parts = [cv2.imdecode(np.frombuffer(t, np.uint8), cv2.IMREAD_COLOR) for t in tables]
+    width = max(p.shape[1] for p in parts)
+    right = np.vstack([cv2.copyMakeBorder(p, 0, 20, 0, width - p.shape[1], cv2.BORDER_CONSTANT, value=(255, 255, 255))
+                       for p in parts])
+    right = cv2.copyMakeBorder(right, 60, max(0, top.shape[0] - right.shape[0] - 60), 20, 20, cv2.BORDER_CONSTANT,
+                               value=(255, 255, 255))[:top.shape[0]]
+    cv2.imwrite(out, np.hstack([top, right]), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    playwright.stop()
+
+
 def live(out: str, photos: str, *counts: str) -> None:
     """Fly ``aeromap live`` over the photos (in a temporary folder), keep a copy of the web map
     after each of the given numbers of photos, and show the copies side by side, all framed on
@@ -186,5 +202,6 @@ def _crop_around(path: str, e: float, n: float, half_m: float, label: str, px: i
 
 if __name__ == "__main__":
     commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live, "true": true,
+                "report": report,
                 "serve": serve}
     commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -60,10 +60,11 @@ def test_gcp_list_crs_forms(tmp_path, header, epsg):
     assert read_gcp_list(tmp_path / "g.txt").crs.to_epsg() == epsg
 
 
-@pytest.mark.parametrize("text, message", [("EPSG:99999999\n", "line 1 should be the CRS"),
-                                           ("EPSG:32632\n1 2 3 4 a.jpg\n", "line 2: should be 'x y z"),
-                                           ("EPSG:32632\n1 2 x 4 5 a.jpg\n", "line 2: x y z pixel_x pixel_y should be numbers"),
-                                           ("EPSG:32632\n1 2 3 4 5 a.jpg p\n9 2 3 4 5 b.jpg p\n", "point p is given at two")])
+@pytest.mark.parametrize("text, message", [
+    ("EPSG:99999999\n", "line 1 should be the CRS"),
+    ("EPSG:32632\n1 2 3 4 a.jpg\n", "line 2: should be 'x y z"),
+    ("EPSG:32632\n1 2 x 4 5 a.jpg\n", "line 2: x y z pixel_x pixel_y should be numbers"),
+    ("EPSG:32632\n1 2 3 4 5 a.jpg p\n9 2 3 4 5 b.jpg p\n", "point p is given at two")])
 def test_gcp_list_faults_name_the_line(tmp_path, text, message):
     (tmp_path / "g.txt").write_text(text)
     with pytest.raises(InputError, match=message):

@@ -226,6 +226,20 @@ def test_pyodm_full_map_matches_aeromap_map(node, survey, cli_full, tmp_path):
 
 
 @pytest.mark.slow
+def test_pyodm_gcp_list_upload_enters_the_adjustment(node, rendered, tmp_path):
+    survey = rendered(SurveySpec(**{**SURVEY.__dict__, "gcps": 5}))
+    task = pyodm.Node("127.0.0.1", node.port).create_task([*photos_of(survey), str(survey / "gcp_list.txt")])
+    task.wait_for_completion(interval=0.5)
+    assert task.info().status.value == 40 and task.info().images_count == 12
+    assert "gcp_list.txt: ground control" in task.output()
+    task.download_assets(str(tmp_path / "assets"))
+    report = json.loads((tmp_path / "assets" / "odm_report" / "report.json").read_text())
+    assert report["control"]["rmse_m"]["gcp"]["count"] >= 3
+    assert report["control"]["rmse_m"]["gcp"]["horizontal"] < 2 * report["gsd_m"]
+    assert 'id="control"' in (tmp_path / "assets" / "odm_report" / "report.html").read_text()
+
+
+@pytest.mark.slow
 @pytest.mark.needs_shared_data
 def test_pyodm_brighton_beach_matches_aeromap_map(node, tmp_path):
     images = shared("brighton_beach_dji", "images")

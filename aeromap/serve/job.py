@@ -91,9 +91,7 @@ def run_map_task(folder: Path, job: dict) -> None:
     values = option_values(job["options"])
     kind = "full+dsm" if config.write_dsm else config.mode.value
     progress = ProgressFile(folder / "progress.json", shares_for(kind, bool(values.get("tiles"))))
-    gcp = sorted(p.name for p in (folder / "gcp").glob("*")) if (folder / "gcp").is_dir() else []
-    if gcp:
-        print(f"kept beside the photos: {', '.join(gcp)} (ground control is not used by this version)", flush=True)
+    config = with_side_files(config, folder / "gcp")
     project = folder / "map"
     report = run_map(folder / "images", project, config, progress)
     print(f"orthophoto: {report['size_px'][1]} x {report['size_px'][0]} px at {report['resolution_m']:.3f} m, "
@@ -106,6 +104,25 @@ def run_map_task(folder: Path, job: dict) -> None:
     write_all_zip(folder, dtm=bool(values.get("dtm")), dsm=bool(values.get("dsm")) or config.mode is Mode.TRUE,
                   tiles=bool(values.get("tiles")))
     progress("zip", 1, 1)
+
+
+def with_side_files(config, side: Path):
+    """``config`` with the text files uploaded beside the photos, as ODM takes them: ``geo.txt``
+    the photos' positions, any other ``.txt`` the ground control (full and true mode)."""
+    from dataclasses import replace
+
+    from aeromap.pipeline import Mode
+
+    texts = sorted(side.glob("*.txt")) if side.is_dir() else []
+    geo = next((p for p in texts if p.name.lower() == "geo.txt"), None)
+    gcp = next((p for p in texts if p.name.lower() != "geo.txt"), None)
+    if gcp is not None and config.mode is Mode.QUICK:
+        print(f"{gcp.name}: ground control needs full mode (without fast-orthophoto): not used", flush=True)
+        gcp = None
+    for path, what in ((gcp, "ground control"), (geo, "photo positions")):
+        if path is not None:
+            print(f"{path.name}: {what}", flush=True)
+    return replace(config, gcp=gcp, geo=geo)
 
 
 def run_change_task(folder: Path, job: dict) -> None:

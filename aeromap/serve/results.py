@@ -8,6 +8,7 @@
     task_output.txt                     the console output
     odm_report/shots.geojson            the camera positions (WGS 84) and rotations, as ODM writes them
     odm_report/report.json              aeromap's report; odm_report/cameras.json its poses
+    odm_report/report.html              the quality report (ground control and check points with --gcp)
 
 Point clouds, meshes and textured models are not made, so they are absent. A change task's
 ``all.zip`` holds its ``change/`` folder (change.tif, changes.geojson, overlays, report.json)
@@ -92,6 +93,8 @@ def write_all_zip(task_folder: Path, dtm: bool, dsm: bool, tiles: bool) -> Path:
         entries[f"orthophoto_tiles/{path.relative_to(tiles_folder).as_posix()}"] = path
     entries["odm_report/report.json"] = project / "report.json"
     entries["odm_report/cameras.json"] = project / "cameras.json"
+    if (project / "report.html").is_file():
+        entries["odm_report/report.html"] = project / "report.html"
     entries["task_output.txt"] = task_folder / "task_output.txt"
     crs, frames = load_cameras(project / "cameras.json")
     photos = {name: read_photo(task_folder / "images" / name) for name in frames}
