@@ -192,15 +192,15 @@ def assert_self_contained(page: str) -> None:
 
 
 def test_report_of_a_map_as_written(plain):
-    """Without the new keys: every section is there, the absent ones say so in a sentence."""
+    """A map as run_map writes it: every section there, no ground control said in a sentence."""
     page = page_of(plain)
     assert_self_contained(page)
     sections = re.findall(r'<section id="([^"]+)"', page)
     assert sections == ["overview", "overlap", "reprojection", "terrain", "ground-control", "rejected-photos",
                         "stages"]
-    assert page.count("<img") == 4       # overview, overlap, terrain, stages
+    assert page.count("<img") == 6       # overview, overlap, per photo, histogram, terrain, stages
     assert "No ground control was given." in page
-    assert "no reprojection error per photo" in page and "no histogram" in page
+    assert "no reprojection error per photo" not in page and "no histogram" not in page
     assert 'id="note"' not in page
     assert 'id="rejected-none">none<' in page
     report = json.loads((plain / "report.json").read_text())
