@@ -22,7 +22,7 @@ from aeromap.camera import load_cameras
 from aeromap.cli import main
 from aeromap.control import read_gcp_list, read_geo_txt
 from aeromap.errors import InputError
-from aeromap.pipeline import MapConfig, run_map
+from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.simulate import SurveySpec
 
 BIASED = dict(gps_sigma=3.0, gps_sigma_v=5.0, gps_bias=(2.0, -2.5, 4.0))
@@ -251,3 +251,32 @@ def test_simulate_writes_gcp_list_from_the_command_line(tmp_path):
     assert control.crs.to_epsg() == 32632 and len(control.points) == 2
     from aeromap.photos import read_photo
     assert not read_photo(tmp_path / "images" / "SIM_0001.JPG").has_gps
+
+
+@pytest.mark.slow
+def test_checkpoints_all_measures_each_point_left_out(survey, with_control, tmp_path):
+    report = _map(survey, tmp_path / "map", survey / "gcp_list.txt", reuse=with_control, checkpoints="all")
+    points = report["control"]["points"]
+    assert len(points) == SURVEY.gcps and all(p["role"] == "check" for p in points)
+    assert set(report["control"]["rmse_m"]) == {"check"}
+    horizontal, vertical = _check_rmse(report)
+    assert horizontal <= 1.5 * report["gsd_m"] and vertical <= 3 * report["gsd_m"]
+
+
+@pytest.mark.slow
+def test_geo_txt_places_photos_without_gps(kite, tmp_path):
+    crs, truth = load_cameras(kite / "truth" / "poses.json")
+    rng = np.random.default_rng(0)
+    lines = [crs] + [f"{name} {p.C[0] + rng.normal(0, 0.5):.3f} {p.C[1] + rng.normal(0, 0.5):.3f} "
+                     f"{p.C[2] + rng.normal(0, 0.5):.3f} 0 0 0 0.5 0.5" for name, (_, p) in sorted(truth.items())]
+    (tmp_path / "geo.txt").write_text("\n".join(lines) + "\n")
+    report = run_map(kite / "images", tmp_path / "map", MapConfig(geo=tmp_path / "geo.txt"))
+    assert report["georeferenced"] is True and report["photos_used"] == 30 and report["crs"] == crs
+    _, mapped = load_cameras(tmp_path / "map" / "cameras.json")
+    error = [np.linalg.norm(mapped[name][1].C - pose.C) for name, (_, pose) in truth.items()]
+    assert np.sqrt(np.mean(np.square(error))) < 0.5                       # the positions' noise, averaged
+
+
+def test_gcp_needs_full_mode(survey, tmp_path):
+    with pytest.raises(InputError, match="--gcp needs full or true mode"):
+        run_map(survey / "images", tmp_path / "m", MapConfig(gcp=survey / "gcp_list.txt", mode=Mode.QUICK))
