@@ -24,6 +24,7 @@ from aeromap.control import read_gcp_list, read_geo_txt
 from aeromap.errors import InputError
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.simulate import SurveySpec
+from tests.test_report import check_in_chromium
 
 BIASED = dict(gps_sigma=3.0, gps_sigma_v=5.0, gps_bias=(2.0, -2.5, 4.0))
 SURVEY = SurveySpec(seed=3, lines=3, photos_per_line=10, image_width=800, image_height=600, gcps=10, **BIASED)
@@ -175,6 +176,11 @@ def test_reported_check_points_equal_an_independent_triangulation(survey, with_c
     rmse = report["control"]["rmse_m"]["check"]
     assert rmse["horizontal"] == pytest.approx(np.sqrt(np.mean(np.sum(residuals[:, :2] ** 2, axis=1))), abs=0.003)
     assert rmse["z"] == pytest.approx(np.sqrt(np.mean(residuals[:, 2] ** 2)), abs=0.003)
+
+
+@pytest.mark.slow
+def test_the_report_of_a_map_with_control_in_chromium(with_control):
+    check_in_chromium(with_control)
 
 
 @pytest.mark.slow

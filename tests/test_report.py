@@ -304,15 +304,14 @@ def test_cli_report_of_an_unfinished_folder_is_one_line(mapped, tmp_path, missin
 # ------------------------------------------------------------------------------ in a browser
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not CHROMIUM.exists(),
-                    reason=f"no Chromium at {CHROMIUM} (apt-get install chromium, or set $AEROMAP_CHROMIUM)")
-def test_page_in_chromium(with_new_keys):
-    """Opened from the file system without a network: every picture shows and the control
-    tables read as report.json."""
+def check_in_chromium(folder: Path) -> None:
+    """Open ``folder``'s report.html from the file system without a network: every picture shows,
+    the control tables read as its report.json, and nothing is fetched from elsewhere."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium, or set $AEROMAP_CHROMIUM)")
     sync_api = pytest.importorskip("playwright.sync_api",
                                    reason="the playwright package is not installed (pip install playwright)")
-    report = json.loads((with_new_keys / "report.json").read_text())
+    report = json.loads((folder / "report.json").read_text())
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM))
         try:
@@ -320,7 +319,7 @@ def test_page_in_chromium(with_new_keys):
             page = context.new_page()
             requests: list[str] = []
             page.on("request", lambda r: requests.append(r.url))
-            page.goto((with_new_keys / REPORT_HTML).resolve().as_uri())
+            page.goto((folder / REPORT_HTML).resolve().as_uri())
             page.wait_for_load_state("load")
             shown = page.eval_on_selector_all("img", "els => els.map(e => e.complete && e.naturalWidth)")
             rows = page.eval_on_selector_all(
@@ -332,6 +331,11 @@ def test_page_in_chromium(with_new_keys):
         finally:
             browser.close()
     assert len(shown) == 6 and all(width and width > 0 for width in shown), shown
-    assert rows == expected_control_rows(report)
+    assert rows == expected_control_rows(report) and rows
     assert rmse == expected_rmse_rows(report)
     assert all(url.startswith(("file:", "data:")) for url in requests), requests
+
+
+@pytest.mark.slow
+def test_page_in_chromium(with_new_keys):
+    check_in_chromium(with_new_keys)
