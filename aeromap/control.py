@@ -115,7 +115,7 @@ def read_gcp_list(path: Path, photo_names: set[str] | None = None, sigma_h: floa
             raise InputError(f"{path}, line {number}: should be 'x y z pixel_x pixel_y image [name]', "
                              f"got {' '.join(fields)!r}")
         x, y, z, px, py = _numbers(fields[:5], path, number, "x y z pixel_x pixel_y")
-        image = fields[5]
+        image = Path(fields[5].replace("\\", "/")).name        # a path written with it: its base name
         if photo_names is not None and image not in photo_names:
             if image.lower() not in by_lower:
                 skipped.append(f"line {number}: {image} is not among the photos")

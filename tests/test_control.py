@@ -41,7 +41,7 @@ def test_gcp_list_as_people_write_it(tmp_path):
         "568414.72\t5205499.44\t417.83\t481.5\t239.3\tSIM_0019.JPG\tA1\n"
         "568414.72 5205499.44 417.83 468.5 409.0 sim_0020.jpg A1 extra columns ignored\n"
         "568500.00 5205600.00 418.00 100.0 200.0 SIM_0001.JPG\n"
-        "568500.00 5205600.00 418.00 110.0 210.0 SIM_0002.JPG   # a comment\n"
+        "568500.00 5205600.00 418.00 110.0 210.0 images/SIM_0002.JPG   # a comment\n"
         "568500.00 5205600.00 418.00 120.0 220.0 NOT_HERE.JPG\n"
         "\n")
     control = read_gcp_list(tmp_path / "gcp_list.txt", {"SIM_0001.JPG", "SIM_0002.JPG", "SIM_0019.JPG",
