@@ -270,7 +270,7 @@ def _run_stages(project: Project, photos_dir, config: MapConfig, executor: Execu
     return project.write_report({
         "mode": config.mode.value,
         "crs": epsg,
-        **_georeferencing(crs, project.stages.get("sfm", {}), control),
+        **_georeferencing(crs, project.stages.get("sfm", {})),
         "photos_total": len(found.photos) + len(found.rejected),
         "photos_used": len(used),
         "photos_rejected": [{"image": r.image, "reason": r.reason} for r in rejected],
@@ -311,7 +311,7 @@ def unplaced_frames(photos: list[Photo], rejected: list[Rejected]) -> list[Frame
     return frames
 
 
-def _georeferencing(crs: CRS, sfm: dict, control) -> dict:
+def _georeferencing(crs: CRS, sfm: dict) -> dict:
     """What places the map on the Earth, for the report: ``georeferenced``, ``note`` and ``control``."""
     out: dict = {"georeferenced": crs != LOCAL_CRS}
     if crs == LOCAL_CRS:
