@@ -132,18 +132,31 @@ def drop_misclicks(rec: pycolmap.Reconstruction, mark: Mark, names: dict[int, st
 # ---------------------------------------------------------------------------------- placement
 
 
-def align_block(rec: pycolmap.Reconstruction, gcps: list[Mark]) -> float | None:
+#: A GCP whose surveyed position lies farther than this (m) from where the others put it is
+#: taken for a wrong coordinate (a typo, another point's) and not used.
+MISPLACED_GCP_M = 1.0
+
+
+def align_block(rec: pycolmap.Reconstruction, gcps: list[Mark]) -> dict[str, float]:
     """Move the whole block by the similarity that puts the GCPs' triangulated positions onto
-    their surveyed ones (three or more GCPs); returns the scale applied, or None if too few."""
-    pairs = [(xyz, m.xyz) for m in gcps if (xyz := triangulate(rec, m.clicks)) is not None]
-    if len(pairs) < 3:
-        return None
-    src, dst = (np.array(side) for side in zip(*pairs))
-    sim = pycolmap.estimate_sim3d(src, dst)
+    their surveyed ones (three or more GCPs; with four or more, LO-RANSAC leaves out those more
+    than :data:`MISPLACED_GCP_M` off). Returns ``{name: metres off}`` of the GCPs left out."""
+    seen = [(m, xyz) for m in gcps if (xyz := triangulate(rec, m.clicks)) is not None]
+    if len(seen) < 3:
+        return {}
+    src, dst = np.array([xyz for _, xyz in seen]), np.array([m.xyz for m, _ in seen])
+    if len(seen) >= 4:
+        options = pycolmap.RANSACOptions(max_error=MISPLACED_GCP_M)
+        options.random_seed = 1
+        found = pycolmap.estimate_sim3d_robust(src, dst, options)
+        sim, inliers = (found["tgt_from_src"], found["inlier_mask"]) if found else (None, None)
+    else:
+        sim, inliers = pycolmap.estimate_sim3d(src, dst), np.ones(len(seen), bool)
     if sim is None:
-        return None
+        return {}
     rec.transform(sim)
-    return float(sim.scale)
+    off = np.linalg.norm(np.array([sim * xyz for xyz in src]) - dst, axis=1)
+    return {m.name: round(float(d), 2) for (m, _), d, inside in zip(seen, off, inliers) if not inside}
 
 
 def _centre(rec: pycolmap.Reconstruction, image_id: int) -> np.ndarray:
@@ -300,7 +313,11 @@ def georeference(rec: pycolmap.Reconstruction, control: Control, origin: np.ndar
     if len(gcps) < 3 and not gps:
         raise InputError(f"photos without GPS need at least 3 ground control points each clicked in 2 photos; "
                          f"{len(gcps)} are")
-    align_block(rec, gcps)
+    for name, metres in align_block(rec, gcps).items():
+        messages.append(f"{name}: its surveyed position is {metres:g} m from where the other GCPs put it "
+                        "(a wrong coordinate?): not used, measured only")
+        next(m for m in marks if m.name == name).role = "rejected"
+    gcps = [m for m in gcps if m.role == "gcp"]
     start = pycolmap.Reconstruction(rec) if leave_each_out else None
     figures = adjust_with_control(rec, gps, gcps, control.sigma_h, control.sigma_v, max_error_px, refine_focal)
     rows = [measure(rec, m) for m in marks]

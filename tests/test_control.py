@@ -203,6 +203,21 @@ def test_a_planted_misclick_is_named_and_does_not_bend_the_block(survey, with_co
 
 
 @pytest.mark.slow
+def test_a_gcp_with_a_wrong_coordinate_is_left_out_and_named(survey, with_control, tmp_path):
+    lines = (survey / "gcp_list.txt").read_text().splitlines()
+    typo = [lines[0]] + [(f"{float(line.split()[0]) + 5:.3f} " + line.split(" ", 1)[1]) if line.endswith(" GCP06")
+                         else line for line in lines[1:]]                  # 5 m east: a typo
+    (tmp_path / "gcp_list.txt").write_text("\n".join(typo) + "\n")
+    report = _map(survey, tmp_path / "map", tmp_path / "gcp_list.txt", reuse=with_control, checkpoints=CHECKS)
+    point = next(p for p in report["control"]["points"] if p["name"] == "GCP06")
+    assert point["role"] == "rejected" and point["residual"][0] == pytest.approx(-5.0, abs=0.2)
+    assert any(m.startswith("GCP06: its surveyed position is") for m in report["control"]["messages"])
+    assert report["control"]["rmse_m"]["gcp"]["count"] == SURVEY.gcps - len(CHECKS) - 1
+    horizontal, vertical = _check_rmse(report)
+    assert horizontal <= 1.5 * report["gsd_m"] and vertical <= 3 * report["gsd_m"]
+
+
+@pytest.mark.slow
 def test_clicks_on_half_size_photos_are_found_and_mended(survey, with_control, tmp_path):
     lines = (survey / "gcp_list.txt").read_text().splitlines()
     halved = [lines[0]]
