@@ -334,11 +334,12 @@ def georeference(rec: pycolmap.Reconstruction, control: Control, origin: np.ndar
 
 def _left_out(start: pycolmap.Reconstruction, gps, gcps: list[Mark], mark: Mark, control: Control,
               max_error_px: float, refine_focal: bool) -> dict:
-    """``mark`` measured as a check point in a block adjusted on the other GCPs."""
+    """``mark`` measured as a check point in a block adjusted on the other GCPs (a GCP left out
+    for its coordinates stays ``rejected``)."""
     rec = pycolmap.Reconstruction(start)
     adjust_with_control(rec, gps, [m for m in gcps if m is not mark], control.sigma_h, control.sigma_v,
                         max_error_px, refine_focal)
-    return {**measure(rec, mark), "role": "check"}
+    return {**measure(rec, mark), "role": "rejected" if mark.role == "rejected" else "check"}
 
 
 def _in_site_crs(row: dict, mark: Mark, origin: np.ndarray) -> dict:
