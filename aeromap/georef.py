@@ -132,31 +132,32 @@ def drop_misclicks(rec: pycolmap.Reconstruction, mark: Mark, names: dict[int, st
 # ---------------------------------------------------------------------------------- placement
 
 
-#: A GCP whose surveyed position lies farther than this (m) from where the others put it is
-#: taken for a wrong coordinate (a typo, another point's) and not used.
+def align_block(rec: pycolmap.Reconstruction, gcps: list[Mark]) -> None:
+    """Move the whole block by the similarity that puts the GCPs' triangulated positions onto
+    their surveyed ones (three or more GCPs; the adjustment does the rest)."""
+    seen = [(m, xyz) for m in gcps if (xyz := triangulate(rec, m.clicks)) is not None]
+    if len(seen) >= 3:
+        sim = pycolmap.estimate_sim3d(np.array([xyz for _, xyz in seen]), np.array([m.xyz for m, _ in seen]))
+        if sim is not None:
+            rec.transform(sim)
+
+
+#: After the adjustment, a GCP measured farther than this from its surveyed position (m), and
+#: five times farther than the others' median, is taken for a wrong coordinate (a typo, another
+#: point's) and left out: a block held by tie points cannot bend that far to meet it.
 MISPLACED_GCP_M = 1.0
 
 
-def align_block(rec: pycolmap.Reconstruction, gcps: list[Mark]) -> dict[str, float]:
-    """Move the whole block by the similarity that puts the GCPs' triangulated positions onto
-    their surveyed ones (three or more GCPs; with four or more, LO-RANSAC leaves out those more
-    than :data:`MISPLACED_GCP_M` off). Returns ``{name: metres off}`` of the GCPs left out."""
-    seen = [(m, xyz) for m in gcps if (xyz := triangulate(rec, m.clicks)) is not None]
-    if len(seen) < 3:
-        return {}
-    src, dst = np.array([xyz for _, xyz in seen]), np.array([m.xyz for m, _ in seen])
-    if len(seen) >= 4:
-        options = pycolmap.RANSACOptions(max_error=MISPLACED_GCP_M)
-        options.random_seed = 1
-        found = pycolmap.estimate_sim3d_robust(src, dst, options)
-        sim, inliers = (found["tgt_from_src"], found["inlier_mask"]) if found else (None, None)
-    else:
-        sim, inliers = pycolmap.estimate_sim3d(src, dst), np.ones(len(seen), bool)
-    if sim is None:
-        return {}
-    rec.transform(sim)
-    off = np.linalg.norm(np.array([sim * xyz for xyz in src]) - dst, axis=1)
-    return {m.name: round(float(d), 2) for (m, _), d, inside in zip(seen, off, inliers) if not inside}
+def misplaced(rec: pycolmap.Reconstruction, gcps: list[Mark]) -> tuple[Mark, float] | None:
+    """The GCP (and its metres off) that the adjusted block puts farthest from its surveyed
+    position, if it is off as :data:`MISPLACED_GCP_M` says; None with three GCPs or fewer."""
+    if len(gcps) <= 3:
+        return None
+    off = [float(np.linalg.norm(row["residual"])) if (row := measure(rec, m))["residual"] is not None else 0.0
+           for m in gcps]
+    worst = int(np.argmax(off))
+    others = np.median([d for k, d in enumerate(off) if k != worst])
+    return (gcps[worst], off[worst]) if off[worst] > max(MISPLACED_GCP_M, 5 * others) else None
 
 
 def _centre(rec: pycolmap.Reconstruction, image_id: int) -> np.ndarray:
@@ -313,13 +314,16 @@ def georeference(rec: pycolmap.Reconstruction, control: Control, origin: np.ndar
     if len(gcps) < 3 and not gps:
         raise InputError(f"photos without GPS need at least 3 ground control points each clicked in 2 photos; "
                          f"{len(gcps)} are")
-    for name, metres in align_block(rec, gcps).items():
-        messages.append(f"{name}: its surveyed position is {metres:g} m from where the other GCPs put it "
-                        "(a wrong coordinate?): not used, measured only")
-        next(m for m in marks if m.name == name).role = "rejected"
-    gcps = [m for m in gcps if m.role == "gcp"]
+    align_block(rec, gcps)
     start = pycolmap.Reconstruction(rec) if leave_each_out else None
     figures = adjust_with_control(rec, gps, gcps, control.sigma_h, control.sigma_v, max_error_px, refine_focal)
+    while (wrong := misplaced(rec, gcps)) is not None:
+        mark, metres = wrong
+        messages.append(f"{mark.name}: its surveyed position is {metres:.2f} m from where the block puts it (a wrong "
+                        "coordinate?): not used, measured only")
+        mark.role = "rejected"
+        gcps = [m for m in gcps if m is not mark]
+        figures = adjust_with_control(rec, gps, gcps, control.sigma_h, control.sigma_v, max_error_px, refine_focal)
     rows = [measure(rec, m) for m in marks]
     if leave_each_out:
         rows = [_left_out(start, gps, gcps, m, control, max_error_px, refine_focal) for m in marks]
