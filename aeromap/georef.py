@@ -176,25 +176,40 @@ def gps_offset(rec: pycolmap.Reconstruction, gps: dict[int, tuple[np.ndarray, np
 _IDENTITY_SIM3 = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)   # quaternion xyzw, translation, scale
 
 
+def adjustment_options(refine_focal: bool) -> pycolmap.BundleAdjustmentOptions:
+    """The final adjustments' options: each camera's distortion (and, if asked, its focal length)
+    refined, quietly, on one Ceres thread: Ceres sums its threads' residuals in the order they
+    finish, so one thread makes the same photos give the same poses to the last bit (and the
+    same map, pixel for pixel)."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_extra_params = True
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = 1
+    return options
+
+
+def every_photo(rec: pycolmap.Reconstruction) -> pycolmap.BundleAdjustmentConfig:
+    """An adjustment of every registered photo."""
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    return config
+
+
 def adjust_with_control(rec: pycolmap.Reconstruction, gps: dict[int, tuple[np.ndarray, np.ndarray]],
                         gcps: list[Mark], sigma_h: float, sigma_v: float, max_error_px: float,
                         refine_focal: bool = False) -> dict:
     """Bundle adjustment of the tie points, the GCPs (clicks and surveyed priors) and the GPS
     ``{image id: (position (3,), covariance (3, 3))}`` shifted by their common offset, in rounds
     that drop tie-point observations beyond ``2 × max_error_px`` and then ``max_error_px``.
-    Returns the figures: observations, reprojection RMS, the GPS offset."""
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = refine_focal
-    options.refine_extra_params = True
-    options.print_summary = False
-    options.ceres.solver_options.num_threads = 1   # one Ceres thread: the same photos, the same map
+    Returns the figures: observations kept and dropped, the GPS offset."""
+    options = adjustment_options(refine_focal)
     before = rec.compute_num_observations()
     offset = gps_offset(rec, gps)
     for threshold in (2 * max_error_px, max_error_px, max_error_px):
         pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
-        config = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            config.add_image(image_id)
+        config = every_photo(rec)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)   # the GCPs and GPS fix it
         adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
         keep = _add_control(adjuster.problem, rec, gps, offset, gcps, sigma_h, sigma_v)

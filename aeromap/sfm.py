@@ -30,7 +30,7 @@ from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor
 from aeromap.frame import Frame, footprint
-from aeromap.georef import Control, georeference, level_block
+from aeromap.georef import Control, adjustment_options, every_photo, georeference, level_block
 from aeromap.steps import StepTimes
 
 log = logging.getLogger(__name__)
@@ -318,7 +318,6 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
             positions = {ids[f.name]: (f.pose.C - origin, priors[f.name].covariance) for f in tagged}
             adjustment, control_report = georeference(rec, control, origin, positions, config.max_error_px,
                                                       config.refine_focal)
-            adjustment["reprojection_rms_px"] = _rms(_residuals(rec))
             adjusted, xyz, turned = to_frames(rec, by_name, origin), sparse_points(rec, origin), 0.0
         else:
             adjustment, control_report = adjust(rec, gps, config), None
@@ -333,7 +332,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
               **adjustment, **gps_residuals([f for f in adjusted if f.name in priors], by_name),
               "datum_rotation_deg": round(turned, 4),
               "rejected": _unregistered(frames, adjusted, {n: matched[i] for n, i in ids.items()}),
-              **photo_figures(rec, adjusted, {n: by_name[n] for n in priors if n in by_name}),
+              **photo_figures(image_residuals(rec), adjusted, {n: by_name[n] for n in priors if n in by_name}),
               **({"control": control_report} if control_report else {}), "steps_s": steps.report()}
     return Reconstruction(adjusted, xyz, report)
 
@@ -442,24 +441,14 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dic
     """Final bundle adjustment with GPS priors and a robust loss: the distortion (and, if asked,
     the focal length) of each camera is refined; observations beyond ``2 × max_error_px`` and then
     ``max_error_px`` are dropped between rounds. Returns the adjustment's figures."""
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = config.refine_focal
-    options.refine_extra_params = True
-    options.print_summary = False
-    # Ceres sums the residuals of its threads in the order they finish: one thread, so the same
-    # photos give the same poses to the last bit (and the same map, pixel for pixel)
-    options.ceres.solver_options.num_threads = 1
+    options = adjustment_options(config.refine_focal)
     observations = rec.compute_num_observations()
     for threshold in (2 * config.max_error_px, config.max_error_px):
         pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
-        bundle = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            bundle.add_image(image_id)
         pycolmap.create_pose_prior_bundle_adjuster(
-            options, pycolmap.PosePriorBundleAdjustmentOptions(), bundle, priors, rec).solve()
+            options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
     return {"observations": rec.compute_num_observations(),
-            "observations_dropped": observations - rec.compute_num_observations(),
-            "reprojection_rms_px": _rms(_residuals(rec))}
+            "observations_dropped": observations - rec.compute_num_observations()}
 
 
 def _rms(errors: np.ndarray) -> float:
@@ -609,12 +598,6 @@ def _observations(rec: pycolmap.Reconstruction) -> Iterable[tuple[pycolmap.Image
             yield image, np.array([o[0] for o in obs]).T, np.array([o[1] for o in obs])
 
 
-def _residuals(rec: pycolmap.Reconstruction) -> np.ndarray:
-    """Reprojection errors of every observation (pixels), all photos together."""
-    errors = list(image_residuals(rec).values())
-    return np.concatenate(errors) if errors else np.zeros(0)
-
-
 def image_residuals(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
     """Reprojection errors (M,) of each registered photo's observations, by name (pixels of the
     photos as decoded, EXIF orientation applied), through aeromap's camera model, so the
@@ -632,18 +615,18 @@ def image_residuals(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
 HISTOGRAM_EDGES = np.round(np.arange(0, 3.01, 0.1), 2)
 
 
-def photo_figures(rec: pycolmap.Reconstruction, adjusted: list[Frame], tagged: dict[str, Frame]) -> dict:
-    """Per photo: reprojection RMS, observations and the adjusted centre minus its GPS position
-    (m, None without GPS); and the histogram of every reprojection error (the last bin takes all
-    beyond)."""
-    errors = image_residuals(rec)
+def photo_figures(errors: dict[str, np.ndarray], adjusted: list[Frame], tagged: dict[str, Frame]) -> dict:
+    """From the photos' reprojection ``errors`` (:func:`image_residuals`): their RMS over all and
+    per photo, with its observations and its adjusted centre minus its GPS position (m, None
+    without GPS); and the histogram of every error (the last bin takes all beyond)."""
     photos = [{"image": f.name, "reprojection_rms_px": _rms(errors.get(f.name, np.zeros(0))),
                "observations": int(len(errors.get(f.name, ()))),
                "gps_residual_m": [round(float(v), 3) for v in f.pose.C - tagged[f.name].pose.C]
                if f.name in tagged else None} for f in adjusted]
     every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
     counts, _ = np.histogram(np.minimum(every, HISTOGRAM_EDGES[-1] - 1e-9), HISTOGRAM_EDGES)
-    return {"photos": photos, "residual_histogram": {"edges": HISTOGRAM_EDGES.tolist(), "counts": counts.tolist()}}
+    return {"reprojection_rms_px": _rms(every), "photos": photos,
+            "residual_histogram": {"edges": HISTOGRAM_EDGES.tolist(), "counts": counts.tolist()}}
 
 
 def sparse_points(rec: pycolmap.Reconstruction, origin: np.ndarray) -> np.ndarray:
