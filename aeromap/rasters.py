@@ -127,6 +127,15 @@ def write_rgb(path, rgb: np.ndarray, grid: Grid) -> None:
         dst.write(np.moveaxis(rgb, 2, 0))
 
 
+def write_mask(path, mask: np.ndarray, grid: Grid) -> None:
+    """Write a (rows, cols) mask as a uint8 GeoTIFF (1 where ``mask`` is true, else 0), tiled, compressed."""
+    with atomic_path(path) as tmp, rasterio.open(
+        tmp, "w", driver="GTiff", width=grid.shape[1], height=grid.shape[0], count=1, dtype="uint8",
+        crs=grid.crs, transform=grid.transform, tiled=True, blockxsize=256, blockysize=256, compress="deflate",
+    ) as dst:
+        dst.write(np.asarray(mask).astype(np.uint8), 1)
+
+
 def open_rgba(path, grid: Grid, compress: str | None = None, bands: int = 4):
     """A tiled GeoTIFF on ``grid`` open for writing RGB(A) uint8 windows.
 

@@ -15,7 +15,7 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timedelta
 from pathlib import Path
 
@@ -27,7 +27,7 @@ from PIL import Image
 from aeromap.camera import Camera, Pose, save_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import crs_name, grid_convergence, lla_to_world, utm_crs, world_to_lla, ypr_to_R_wc
-from aeromap.rasters import Grid, write_heights, write_rgb
+from aeromap.rasters import Grid, write_heights, write_mask, write_rgb
 
 log = logging.getLogger(__name__)
 
@@ -68,10 +68,13 @@ class SurveySpec:
     angle_sigma: float = 1.5           # tag noise: gimbal yaw, pitch, roll
     noise_dn: float = 2.0              # image noise, digital numbers
     margin: float = 12.0               # scene beyond the footprints
+    sun: tuple[float, float] | None = None   # sun azimuth (from north, clockwise) and elevation: shadows
+    vehicles: int = 0                  # cars parked along the roads
 
     def __post_init__(self) -> None:
         """Refuse what cannot be simulated: :class:`InputError` naming the field and its value."""
-        for name, least in (("seed", 0), ("lines", 1), ("photos_per_line", 1), ("buildings", 0), ("trees", 0)):
+        for name, least in (("seed", 0), ("lines", 1), ("photos_per_line", 1), ("buildings", 0), ("trees", 0),
+                            ("vehicles", 0)):
             if getattr(self, name) < least:
                 raise InputError(f"{name}={getattr(self, name)}: should be at least {least}")
         for name in ("altitude", "focal_35mm", "texture_res", "dsm_res"):
@@ -84,6 +87,9 @@ class SurveySpec:
         if not 0 <= low <= high < self.altitude:
             raise InputError(f"building_height={tuple(self.building_height)}: should be MIN MAX with "
                              f"0 ≤ MIN ≤ MAX < the altitude ({self.altitude:g} m)")
+        if self.sun is not None and not (len(self.sun) == 2 and 0 < self.sun[1] <= 90):
+            raise InputError(f"sun={tuple(self.sun)}: should be AZIMUTH ELEVATION (degrees) with "
+                             "0 < ELEVATION ≤ 90")
 
     @property
     def camera(self) -> Camera:
@@ -112,13 +118,19 @@ MAX_SCENE_PIXELS = 400_000_000
 
 @dataclass(frozen=True)
 class Scene:
-    """Truth rasters: ``texture`` (rows, cols, 3) uint8 on ``texture_grid``; heights on ``dsm_grid``."""
+    """Truth rasters: ``texture`` (rows, cols, 3) uint8 on ``texture_grid``; heights on ``dsm_grid``.
+
+    Under a sun (:func:`light`), ``texture`` is the shaded ground, ``albedo`` (same shape) the
+    unshaded one and ``shade`` (rows, cols) uint8 the shadows' depth, 0 (sunlit) … 255; else None.
+    """
 
     texture: np.ndarray
     texture_grid: Grid
     dsm: np.ndarray
     dtm: np.ndarray
     dsm_grid: Grid
+    albedo: np.ndarray | None = None
+    shade: np.ndarray | None = None
 
     @property
     def coarse(self) -> np.ndarray:
@@ -149,8 +161,28 @@ def _terrain(e: np.ndarray, n: np.ndarray, spec: SurveySpec, rng: np.random.Gene
     return z.astype(np.float32)
 
 
+#: A road: its centre line through ``(e0, n0)`` at ``angle`` (radians from east, anticlockwise), ``width`` m.
+Road = tuple[float, float, float, float]
+
+#: Roof colours of the buildings; body colours of the parked cars (bright and dark).
+ROOFS = [(150, 60, 50), (120, 120, 125), (90, 70, 60), (170, 90, 70), (70, 80, 95)]
+CAR_COLOURS = [(200, 35, 30), (235, 235, 238), (35, 70, 165), (215, 190, 40), (200, 200, 205),
+               (25, 25, 30), (60, 62, 68), (40, 48, 70), (85, 30, 35)]
+#: A parked car: half length, half width, height (m).
+CAR_SIZE = (2.25, 0.9, 1.5)
+#: Field (Voronoi) cells of the texture, and the colours of their crops.
+FIELD_CELLS = 40
+FIELD_PALETTE = np.array([(95, 130, 60), (140, 150, 70), (180, 160, 90), (120, 100, 70), (80, 115, 55),
+                          (160, 140, 100), (105, 140, 85)], np.float32)
+#: Seed-sequence tags of the scene's own random streams (beside the layout's ``default_rng(seed)``).
+LEAF_STREAM, VEHICLE_STREAM = 2, 3
+
+
 @dataclass(frozen=True)
 class _Box:
+    """A building or a parked car: centre ``(e, n)``, half sizes along ``angle`` (radians from east)
+    and across, flat top ``height`` m above the highest ground under it, its ``roof`` colour."""
+
     e: float
     n: float
     half_l: float
@@ -158,6 +190,7 @@ class _Box:
     angle: float
     height: float
     roof: tuple[int, int, int]
+    uid: int = 0
 
     def local(self, ee: np.ndarray, nn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c, s = np.cos(self.angle), np.sin(self.angle)
@@ -168,10 +201,63 @@ class _Box:
         u, v = self.local(ee, nn)
         return (np.abs(u) <= self.half_l) & (np.abs(v) <= self.half_w)
 
+    @property
+    def radius(self) -> float:
+        """Of the circle around it."""
+        return float(np.hypot(self.half_l, self.half_w))
+
+
+@dataclass(frozen=True)
+class Tree:
+    """A tree: crown centre ``(e, n)``, crown ``radius`` and ``height`` (m); ``uid`` seeds its leaves."""
+
+    e: float
+    n: float
+    radius: float
+    height: float
+    uid: int
+
+
+@dataclass(frozen=True)
+class Fields:
+    """The Voronoi field cells: ``seeds`` (K, 2) E, N; per cell ``colour`` (K, 3), crop-row ``angle``
+    (K,, radians) and ``period`` (K,, m), float32."""
+
+    seeds: np.ndarray
+    colour: np.ndarray
+    angle: np.ndarray
+    period: np.ndarray
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The objects of a site, in world metres of the grids' CRS, drawn from ``seed``; the texture and
+    the DSM are drawn from it (:func:`make_scene`). Editing one object changes the rasters only at it.
+
+    ``dtm`` (rows, cols) float32 on ``dsm_grid``; ``noise`` is the state of the scene generator after
+    the layout's draws, the start of the texture's background noise (fields' grain, asphalt).
+    """
+
+    seed: int
+    texture_grid: Grid
+    dsm_grid: Grid
+    dtm: np.ndarray
+    roads: tuple[Road, ...]
+    buildings: tuple[_Box, ...]
+    trees: tuple[Tree, ...]
+    fields: Fields
+    vehicles: tuple[_Box, ...]
+    noise: dict
+
+    @property
+    def inner(self) -> tuple[float, float, float, float]:
+        """Where objects are placed: the texture's bounds 15 m in."""
+        w, s, e, n = self.texture_grid.bounds
+        return w + 15, s + 15, e - 15, n - 15
+
 
 def _place_buildings(spec: SurveySpec, bounds, roads, rng) -> list[_Box]:
     w, s, e, n = bounds
-    roofs = [(150, 60, 50), (120, 120, 125), (90, 70, 60), (170, 90, 70), (70, 80, 95)]
     boxes: list[_Box] = []
     for _ in range(spec.buildings * 20):
         if len(boxes) == spec.buildings:
@@ -184,8 +270,41 @@ def _place_buildings(spec: SurveySpec, bounds, roads, rng) -> list[_Box]:
         if any(_line_distance(ce, cn, road) < radius + road[3] / 2 + 2 for road in roads):
             continue
         boxes.append(_Box(ce, cn, half_l, half_w, rng.uniform(0, np.pi), rng.uniform(*spec.building_height),
-                          roofs[rng.integers(len(roofs))]))
+                          ROOFS[rng.integers(len(ROOFS))], uid=len(boxes)))
     return boxes
+
+
+def place_vehicles(count: int, layout: Layout, rng: np.random.Generator, uids: list[int] | None = None,
+                   colours: list[tuple[int, int, int] | None] | None = None,
+                   avoid: tuple[_Box, ...] = ()) -> list[_Box]:
+    """Up to ``count`` cars parked along the edges of the layout's roads (inside :attr:`Layout.inner`),
+    clear of its vehicles, of ``avoid``, of each other and of the crossings; ``uids`` and ``colours``
+    (per car; a None colour: drawn) are drawn when not given."""
+    w, s, e, n = layout.inner
+    reach = float(np.hypot(e - w, n - s))
+    hl, hw, height = CAR_SIZE
+    cars: list[_Box] = []
+    for k in range(count):
+        for _ in range(100):
+            road = layout.roads[rng.integers(len(layout.roads))]
+            along, side = rng.uniform(-reach, reach), rng.choice([-1.0, 1.0])
+            offset = side * (road[3] / 2 - hw - 0.25)
+            ce = road[0] + along * np.cos(road[2]) - offset * np.sin(road[2])
+            cn = road[1] + along * np.sin(road[2]) + offset * np.cos(road[2])
+            colour = CAR_COLOURS[rng.integers(len(CAR_COLOURS))]
+            if colours and colours[k] is not None:
+                colour = colours[k]
+            car = _Box(float(ce), float(cn), hl, hw, float(road[2] + rng.choice([0.0, np.pi])), height,
+                       tuple(int(c) for c in colour), uids[k] if uids else int(rng.integers(2**31)))
+            if not (w < ce < e and s < cn < n):
+                continue
+            if any(np.hypot(ce - b.e, cn - b.n) < 2 * hl + 0.8 for b in (*layout.vehicles, *avoid, *cars)):
+                continue
+            if any(r is not road and _line_distance(ce, cn, r) < r[3] / 2 + hl + 1 for r in layout.roads):
+                continue
+            cars.append(car)
+            break
+    return cars
 
 
 def _line_distance(e, n, road) -> np.ndarray:
@@ -194,8 +313,8 @@ def _line_distance(e, n, road) -> np.ndarray:
     return np.abs(-(e - e0) * np.sin(angle) + (n - n0) * np.cos(angle))
 
 
-def make_scene(spec: SurveySpec, bounds: tuple[float, float, float, float], crs) -> Scene:
-    """Build the truth texture and heights over ``bounds`` (w, s, e, n) in ``crs``."""
+def draw_layout(spec: SurveySpec, bounds: tuple[float, float, float, float], crs) -> Layout:
+    """The site's objects and terrain over ``bounds`` (w, s, e, n) in ``crs``, from ``spec.seed``."""
     rng = np.random.default_rng(spec.seed)
     tex_grid = Grid.covering(crs, bounds, spec.texture_res)
     dsm_grid = Grid.covering(crs, tex_grid.bounds, spec.dsm_res)
@@ -203,24 +322,50 @@ def make_scene(spec: SurveySpec, bounds: tuple[float, float, float, float], crs)
     de, dn = dsm_grid.centres()
     dtm = _terrain(de, dn, spec, rng)
     w, s, e, n = tex_grid.bounds
-    roads = [
+    roads = (
         (rng.uniform(w + 30, e - 30), (s + n) / 2, np.pi / 2 + rng.uniform(-0.3, 0.3), rng.uniform(5, 7)),
         ((w + e) / 2, rng.uniform(s + 30, n - 30), rng.uniform(-0.3, 0.3), rng.uniform(5, 7)),
-    ]
+    )
     boxes = _place_buildings(spec, tex_grid.bounds, roads, rng)
-    trees = [(rng.uniform(w, e), rng.uniform(s, n), rng.uniform(1.5, 3.5), rng.uniform(3, 8))
-             for _ in range(spec.trees)]
-    texture = _texture(tex_grid, te, tn, roads, boxes, trees, rng)
+    trees = [Tree(rng.uniform(w, e), rng.uniform(s, n), rng.uniform(1.5, 3.5), rng.uniform(3, 8), k)
+             for k in range(spec.trees)]
+    seeds = np.column_stack([rng.uniform(te.min(), te.max(), FIELD_CELLS),
+                             rng.uniform(tn.min(), tn.max(), FIELD_CELLS)])
+    colour = FIELD_PALETTE[rng.integers(len(FIELD_PALETTE), size=FIELD_CELLS)]
+    angle = rng.uniform(0, np.pi, FIELD_CELLS).astype(np.float32)
+    period = rng.uniform(0.8, 3.0, FIELD_CELLS).astype(np.float32)
+    layout = Layout(spec.seed, tex_grid, dsm_grid, dtm, roads, tuple(boxes), tuple(trees),
+                    Fields(seeds, colour, angle, period), (), rng.bit_generator.state)
+    if spec.vehicles:
+        vehicle_rng = np.random.default_rng([spec.seed, VEHICLE_STREAM])
+        layout = replace(layout, vehicles=tuple(place_vehicles(spec.vehicles, layout, vehicle_rng)))
+    return layout
+
+
+def make_scene(spec: SurveySpec, bounds: tuple[float, float, float, float], crs,
+               layout: Layout | None = None) -> Scene:
+    """Build the truth texture and heights over ``bounds`` (w, s, e, n) in ``crs``: from ``layout``
+    if given (then ``bounds`` and ``crs`` are its own), else from :func:`draw_layout`; lit by
+    ``spec.sun`` if set (:func:`light`)."""
+    layout = layout or draw_layout(spec, bounds, crs)
+    scene = Scene(_texture(layout), layout.texture_grid, _heights(layout), layout.dtm, layout.dsm_grid)
+    return light(scene, spec.sun) if spec.sun else scene
+
+
+def _heights(layout: Layout) -> np.ndarray:
+    """The DSM (rows, cols) float32 on the layout's DSM grid: terrain, boxes (flat tops), tree domes."""
+    de, dn = layout.dsm_grid.centres()
+    dtm = layout.dtm
     dsm = dtm.copy()
     dee, dnn = np.meshgrid(de, dn)
-    for box in boxes:
+    for box in (*layout.buildings, *layout.vehicles):
         inside = box.inside(dee, dnn)
         dsm[inside] = np.max(dtm[inside]) + box.height if inside.any() else 0
-    for te_, tn_, radius, height in trees:
-        d2 = ((dee - te_) ** 2 + (dnn - tn_) ** 2) / radius**2
-        crown = np.where(d2 < 1, dtm + height * np.sqrt(np.clip(1 - d2, 0, 1)), -np.inf)
+    for tree in layout.trees:
+        d2 = ((dee - tree.e) ** 2 + (dnn - tree.n) ** 2) / tree.radius**2
+        crown = np.where(d2 < 1, dtm + tree.height * np.sqrt(np.clip(1 - d2, 0, 1)), -np.inf)
         dsm = np.maximum(dsm, crown.astype(np.float32))
-    return Scene(texture, tex_grid, dsm, dtm, dsm_grid)
+    return dsm
 
 
 def _around(grid: Grid, e: float, n: float, radius: float) -> tuple[slice, slice]:
@@ -232,48 +377,178 @@ def _around(grid: Grid, e: float, n: float, radius: float) -> tuple[slice, slice
     return slice(r0, r1), slice(c0, c1)
 
 
-def _texture(grid: Grid, e, n, roads, boxes, trees, rng) -> np.ndarray:
-    """The true orthophoto, (rows, cols, 3) uint8."""
+def _window_coords(grid: Grid, win: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
+    """World E and N (float32, the window's shape) of the pixel centres in ``win`` of ``grid``."""
+    e, n = grid.centres()
+    return np.meshgrid(e.astype(np.float32)[win[1]], n.astype(np.float32)[win[0]])
+
+
+def box_footprint(grid: Grid, box: _Box) -> tuple[tuple[slice, slice], np.ndarray, np.ndarray, np.ndarray]:
+    """The window of ``grid`` around ``box``, the box's local coordinates ``u`` (along), ``v``
+    (across) there, and the pixels inside it, each of the window's shape."""
+    win = _around(grid, box.e, box.n, box.radius)
+    u, v = box.local(*_window_coords(grid, win))
+    return win, u, v, (np.abs(u) <= box.half_l) & (np.abs(v) <= box.half_w)
+
+
+def crown_footprint(grid: Grid, tree: Tree) -> tuple[tuple[slice, slice], np.ndarray, np.ndarray]:
+    """The window of ``grid`` around ``tree``, the distance from its centre in crown radii there,
+    and the pixels of its crown (``d < 1``)."""
+    win = _around(grid, tree.e, tree.n, tree.radius)
+    ee, nn = _window_coords(grid, win)
+    d = np.hypot(ee - tree.e, nn - tree.n) / tree.radius
+    return win, d, d < 1
+
+
+def field_labels(layout: Layout) -> np.ndarray:
+    """The field cell of every texture pixel, (rows, cols) uint8 (found on a grid 8 × coarser)."""
+    grid = layout.texture_grid
     rows, cols = grid.shape
-    ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32))
-    # fields: Voronoi cells (found on a coarse grid), each with a colour and crop rows
+    e, n = grid.centres()
     step = 8
-    seeds = np.column_stack([rng.uniform(e.min(), e.max(), 40), rng.uniform(n.min(), n.max(), 40)])
-    ce, cn = ee[::step, ::step], nn[::step, ::step]
+    ce, cn = np.meshgrid(e.astype(np.float32)[::step], n.astype(np.float32)[::step])
+    seeds = layout.fields.seeds
     d2 = (ce[..., None] - seeds[:, 0]) ** 2 + (cn[..., None] - seeds[:, 1]) ** 2
-    label = cv2.resize(np.argmin(d2, axis=-1).astype(np.uint8), (cols, rows), interpolation=cv2.INTER_NEAREST)
-    palette = np.array([(95, 130, 60), (140, 150, 70), (180, 160, 90), (120, 100, 70), (80, 115, 55),
-                        (160, 140, 100), (105, 140, 85)], np.float32)
-    colour = palette[rng.integers(len(palette), size=40)][label]
-    angle = rng.uniform(0, np.pi, 40).astype(np.float32)[label]
-    period = rng.uniform(0.8, 3.0, 40).astype(np.float32)[label]
+    return cv2.resize(np.argmin(d2, axis=-1).astype(np.uint8), (cols, rows), interpolation=cv2.INTER_NEAREST)
+
+
+def road_mask(layout: Layout) -> np.ndarray:
+    """The asphalt, (rows, cols) bool on the texture grid."""
+    e, n = layout.texture_grid.centres()
+    ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32))
+    return np.any([_line_distance(ee, nn, road) < road[3] / 2 for road in layout.roads], axis=0)
+
+
+def _texture(layout: Layout) -> np.ndarray:
+    """The true orthophoto of ``layout``, (rows, cols, 3) uint8 on its texture grid."""
+    grid = layout.texture_grid
+    rows, cols = grid.shape
+    e, n = grid.centres()
+    ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32))
+    rng = np.random.default_rng()
+    rng.bit_generator.state = layout.noise
+    # fields: Voronoi cells, each with a colour and crop rows
+    label = field_labels(layout)
+    fields = layout.fields
+    colour, angle, period = fields.colour[label], fields.angle[label], fields.period[label]
     rows_pattern = np.sin(np.float32(2 * np.pi) * (ee * np.cos(angle) + nn * np.sin(angle)) / period)
     img = colour * (1 + 0.12 * rows_pattern[..., None])
     for cell, amp in [(2, 0.10), (12, 0.10), (60, 0.12), (400, 0.15)]:
         img *= 1 + amp * _smooth_noise((rows, cols), cell, rng)[..., None]
-    for road in roads:
+    for road in layout.roads:
         dist = _line_distance(ee, nn, road)
         along = (ee - road[0]) * np.cos(road[2]) + (nn - road[1]) * np.sin(road[2])
         asphalt = 75 + 10 * _smooth_noise((rows, cols), 3, rng)
         img[dist < road[3] / 2] = asphalt[dist < road[3] / 2, None]
         dash = (dist < 0.08) & ((along % 6.0) < 3.0)
         img[dash] = 230
-    for box in boxes:
-        win = _around(grid, box.e, box.n, np.hypot(box.half_l, box.half_w))
-        u, v = box.local(ee[win], nn[win])
-        inside = (np.abs(u) <= box.half_l) & (np.abs(v) <= box.half_w)
-        shade = np.where(v > 0, 1.1, 0.85) * (1 + 0.05 * np.sin(2 * np.pi * u / 0.4))
-        roof = np.array(box.roof, np.float32) * shade[..., None]
-        edge = (box.half_l - np.abs(u) < 0.25) | (box.half_w - np.abs(v) < 0.25)
-        roof[edge] *= 0.6
-        img[win][inside] = roof[inside]
-    for te_, tn_, radius, _ in trees:
-        win = _around(grid, te_, tn_, radius)
-        d = np.hypot(ee[win] - te_, nn[win] - tn_) / radius
-        crown = d < 1
-        leaf = 0.55 + 0.35 * np.sqrt(np.clip(1 - d, 0, 1)) + 0.15 * rng.uniform(-1, 1, d.shape)
-        img[win][crown] = np.array([40, 85, 35], np.float32) * leaf[crown, None]
+    for box in layout.buildings:
+        _paint_roof(img, grid, box)
+    for car in layout.vehicles:
+        _paint_car(img, grid, car)
+    for tree in layout.trees:
+        _paint_crown(img, grid, tree, layout.seed)
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _paint_roof(img: np.ndarray, grid: Grid, box: _Box) -> None:
+    """A gabled roof (two shades, tiles, a dark rim) into ``img`` (rows, cols, 3) float32."""
+    win, u, v, inside = box_footprint(grid, box)
+    shade = np.where(v > 0, 1.1, 0.85) * (1 + 0.05 * np.sin(2 * np.pi * u / 0.4))
+    roof = np.array(box.roof, np.float32) * shade[..., None]
+    edge = (box.half_l - np.abs(u) < 0.25) | (box.half_w - np.abs(v) < 0.25)
+    roof[edge] *= 0.6
+    img[win][inside] = roof[inside]
+
+
+def _paint_car(img: np.ndarray, grid: Grid, car: _Box) -> None:
+    """A car seen from above (body colour, dark windscreen and rear window, a darker rim)."""
+    win, u, v, inside = box_footprint(grid, car)
+    body = np.broadcast_to(np.array(car.roof, np.float32), (*u.shape, 3)).copy()
+    glass = (np.abs(v) < car.half_w - 0.15) & (((u > 0.35) & (u < 1.05)) | ((u > -1.6) & (u < -1.15)))
+    body[glass] = (35, 40, 48)
+    body[(car.half_l - np.abs(u) < 0.08) | (car.half_w - np.abs(v) < 0.08)] *= 0.7
+    img[win][inside] = body[inside]
+
+
+def _paint_crown(img: np.ndarray, grid: Grid, tree: Tree, seed: int) -> None:
+    """A tree crown with leaf noise of its own (from ``seed`` and the tree's uid)."""
+    win, d, crown = crown_footprint(grid, tree)
+    rng = np.random.default_rng([seed, LEAF_STREAM, tree.uid])
+    leaf = 0.55 + 0.35 * np.sqrt(np.clip(1 - d, 0, 1)) + 0.15 * rng.uniform(-1, 1, d.shape)
+    img[win][crown] = np.array([40, 85, 35], np.float32) * leaf[crown, None]
+
+
+# ----------------------------------------------------------------------------------- sun
+
+#: How a shadow tints the ground (R, G, B gains): darker, a little blue (the sky's light).
+SHADOW_TINT = np.array([0.45, 0.5, 0.6], np.float32)
+#: Height (m) over which a shadow's edge fades: a few cm on the ground.
+SHADOW_SOFTNESS = 0.04
+
+
+def shadow_heights(dsm: np.ndarray, res: float, sun: tuple[float, float]) -> np.ndarray:
+    """The top of the shadow volume over each DSM cell, (rows, cols) float32 (−inf: none).
+
+    ``sun`` = (azimuth from north clockwise, elevation), degrees. Marching toward the sun one cell
+    (``res`` m) at a time up to the height range / tan(elevation), a cell lies in shadow when the
+    DSM shifted by the step rises above its height + step · tan(elevation): the result is the
+    highest of those shifted heights less the rise, so a cell is shadowed where it exceeds the DSM.
+    """
+    azimuth, elevation = np.radians(sun[0]), np.radians(sun[1])
+    rise = np.tan(elevation)
+    steps = int(np.ceil(float(dsm.max() - dsm.min()) / rise / res)) + 1
+    low = float(dsm.min())
+    top = np.full(dsm.shape, -np.inf, np.float32)
+    for k in range(1, steps + 1):
+        shift = np.float32([[1, 0, k * np.sin(azimuth)], [0, 1, -k * np.cos(azimuth)]])
+        shifted = cv2.warpAffine(dsm, shift, (dsm.shape[1], dsm.shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=low)
+        np.maximum(top, shifted - np.float32(k * res * rise), out=top)
+    return top
+
+
+def _to_texture_grid(raster: np.ndarray, src: Grid, dst: Grid, rows: slice) -> np.ndarray:
+    """``raster`` (on ``src``) sampled bilinearly at the pixel centres of ``rows`` of ``dst``, float32."""
+    scale = dst.res / src.res
+    x0 = (dst.left - src.left) / src.res + 0.5 * scale - 0.5
+    y0 = (src.top - dst.top) / src.res + (rows.start + 0.5) * scale - 0.5
+    to_src = np.float32([[scale, 0, x0], [0, scale, y0]])
+    return cv2.warpAffine(raster, to_src, (dst.shape[1], rows.stop - rows.start),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+
+
+def shade_weights(dsm: np.ndarray, dsm_grid: Grid, texture_grid: Grid, sun: tuple[float, float]) -> np.ndarray:
+    """How deep each texture pixel lies in a shadow of the DSM, (rows, cols) uint8, 0 (sunlit) to 255.
+
+    The shadow tops (:func:`shadow_heights`) and the DSM, both sampled bilinearly at the texture's
+    pixel centres, are compared there: the edges follow the casters finer than the DSM's cells and
+    fade over :data:`SHADOW_SOFTNESS` of height.
+    """
+    top = shadow_heights(dsm, dsm_grid.res, sun)
+    top = np.where(np.isfinite(top), top, np.float32(dsm.min() - 1)).astype(np.float32)
+    out = np.empty(texture_grid.shape, np.uint8)
+    for r0 in range(0, texture_grid.shape[0], 1024):
+        rows = slice(r0, min(r0 + 1024, texture_grid.shape[0]))
+        depth = _to_texture_grid(top, dsm_grid, texture_grid, rows) - _to_texture_grid(dsm, dsm_grid, texture_grid, rows)
+        out[rows] = np.round(255 * np.clip(depth / SHADOW_SOFTNESS + 0.5, 0, 1)).astype(np.uint8)
+    return out
+
+
+def shaded(albedo: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``albedo`` (rows, cols, 3) uint8 darkened by shadow ``weights`` (rows, cols) uint8, uint8."""
+    out = np.empty_like(albedo)
+    for r0 in range(0, albedo.shape[0], 1024):
+        w = weights[r0:r0 + 1024, :, None].astype(np.float32) / 255
+        out[r0:r0 + 1024] = np.clip(albedo[r0:r0 + 1024] * (1 - w * (1 - SHADOW_TINT)) + 0.5, 0, 255).astype(np.uint8)
+    return out
+
+
+def light(scene: Scene, sun: tuple[float, float]) -> Scene:
+    """``scene`` under ``sun`` (azimuth, elevation, degrees): its texture shaded where the DSM casts
+    shadows; the unshaded texture kept as ``albedo``, the weights as ``shade``."""
+    weights = shade_weights(scene.dsm, scene.dsm_grid, scene.texture_grid, sun)
+    return replace(scene, texture=shaded(scene.texture, weights), albedo=scene.texture, shade=weights)
 
 
 # ---------------------------------------------------------------------------------- flight
@@ -309,9 +584,13 @@ def lawnmower(spec: SurveySpec, centre_en: np.ndarray) -> np.ndarray:
     return np.array(stations)
 
 
-def plan_shots(spec: SurveySpec, crs, stations: np.ndarray, takeoff_z: float, rng) -> list[Shot]:
-    """Photos at ``stations`` (N, 3: E, N, true heading) with flight jitter and tag noise."""
-    start = datetime(2026, 6, 1, 10, 0, 0)
+#: When the simulated flights start (an epoch's: later).
+FLIGHT_START = datetime(2026, 6, 1, 10, 0, 0)
+
+
+def plan_shots(spec: SurveySpec, crs, stations: np.ndarray, takeoff_z: float, rng,
+               start: datetime = FLIGHT_START) -> list[Shot]:
+    """Photos at ``stations`` (N, 3: E, N, true heading) with flight jitter and tag noise, 3 s apart."""
     shots = []
     for index, (e, n, heading) in enumerate(stations):
         true_c = np.array([e, n, takeoff_z + spec.altitude]) + rng.normal(0, [0.5, 0.5, 0.3])
@@ -404,9 +683,10 @@ def max_heights(dsm: np.ndarray, block: int) -> np.ndarray:
     return cv2.dilate(blocks, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) + 0.01
 
 
-def render(scene: Scene, camera: Camera, pose: Pose, gain: float, vignette: float,
+def render(scene: Scene, camera: Camera, pose: Pose, gain: float | np.ndarray, vignette: float,
            noise_dn: float, rng, dirs_c: np.ndarray | None = None) -> np.ndarray:
-    """Ray-cast one photo, (height, width, 3) uint8, with exposure ``gain``, vignetting and noise."""
+    """Ray-cast one photo, (height, width, 3) uint8, with exposure ``gain`` (one, or per channel
+    R, G, B (3,)), vignetting and noise."""
     if dirs_c is None:
         dirs_c = pixel_rays(camera)
     out = np.empty((dirs_c.shape[1], 3), np.float32)
@@ -416,7 +696,7 @@ def render(scene: Scene, camera: Camera, pose: Pose, gain: float, vignette: floa
     img = out.reshape(camera.height, camera.width, 3)
     jj, ii = np.meshgrid(np.linspace(-1, 1, camera.width), np.linspace(-1, 1, camera.height))
     falloff = 1 - vignette * (jj**2 + ii**2) / 2
-    img = img * (gain * falloff)[..., None]
+    img = img * (gain * falloff)[..., None] if np.ndim(gain) == 0 else img * (falloff[..., None] * gain)
     img = cv2.GaussianBlur(img, (0, 0), 0.6)
     img += noise_dn * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
@@ -470,22 +750,33 @@ def write_photo(path: Path, image: np.ndarray, shot: Shot, spec: SurveySpec) -> 
     Image.fromarray(image).save(path, "JPEG", quality=92, exif=exif, xmp=_xmp(shot))
 
 
-def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int], None] | None = None,
-             stations_lla: np.ndarray | None = None) -> dict:
-    """Render the survey into ``out`` (images/ and truth/); returns a summary dict.
+@dataclass(frozen=True)
+class Flight:
+    """How a survey is flown: ``stations`` (N, 3: E, N, true heading) in the scene's CRS; ``rng`` for
+    the flight jitter, the tags' and the photos' noise; the ``start`` time; ``gains`` (R, G, B) the
+    epoch's exposure and season tint on every photo (None: 1); ``targets_over`` the stations the GCP
+    targets spread over (None: ``stations``)."""
 
-    ``stations_lla`` (N, 3: lat, lon, true heading), e.g. from a flight plan, replaces the
-    spec's own lawnmower (``lat``, ``lon``, ``lines``, ``photos_per_line`` are then unused).
-    """
-    out = Path(out)
-    rng = np.random.default_rng(spec.seed + 1)
+    stations: np.ndarray
+    rng: np.random.Generator
+    start: datetime = FLIGHT_START
+    gains: tuple[float, float, float] | None = None
+    targets_over: np.ndarray | None = None
+
+
+def flight_stations(spec: SurveySpec, stations_lla: np.ndarray | None = None) -> tuple[object, np.ndarray]:
+    """The CRS and the stations (N, 3: E, N, true heading) of the spec's lawnmower, or of ``stations_lla``."""
     if stations_lla is None:
         crs = utm_crs(spec.lat, spec.lon)
-        stations = lawnmower(spec, lla_to_world(crs, spec.lat, spec.lon, 0.0)[:2, 0])
-    else:
-        crs = utm_crs(float(np.mean(stations_lla[:, 0])), float(np.mean(stations_lla[:, 1])))
-        en = lla_to_world(crs, stations_lla[:, 0], stations_lla[:, 1], 0.0)[:2].T
-        stations = np.column_stack([en, stations_lla[:, 2]])
+        return crs, lawnmower(spec, lla_to_world(crs, spec.lat, spec.lon, 0.0)[:2, 0])
+    crs = utm_crs(float(np.mean(stations_lla[:, 0])), float(np.mean(stations_lla[:, 1])))
+    en = lla_to_world(crs, stations_lla[:, 0], stations_lla[:, 1], 0.0)[:2].T
+    return crs, np.column_stack([en, stations_lla[:, 2]])
+
+
+def scene_bounds(spec: SurveySpec, crs, stations: np.ndarray) -> tuple[float, float, float, float]:
+    """The scene's (w, s, e, n): the stations' box, half a footprint diagonal and the margin around;
+    :class:`InputError` if its texture would be too large."""
     reach = max(spec.footprint) * 0.75 + spec.margin            # half a diagonal, and the margin
     bounds = (stations[:, 0].min() - reach, stations[:, 1].min() - reach,
               stations[:, 0].max() + reach, stations[:, 1].max() + reach)
@@ -494,17 +785,48 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
         raise InputError(f"{len(stations)} photos: the scene would be {rows} × {cols} px at texture_res="
                          f"{spec.texture_res:g} m, more than {MAX_SCENE_PIXELS:,}; simulate fewer lines or "
                          "photos per line")
+    return bounds
+
+
+def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int], None] | None = None,
+             stations_lla: np.ndarray | None = None) -> dict:
+    """Render the survey into ``out`` (images/ and truth/); returns a summary dict.
+
+    ``stations_lla`` (N, 3: lat, lon, true heading), e.g. from a flight plan, replaces the
+    spec's own lawnmower (``lat``, ``lon``, ``lines``, ``photos_per_line`` are then unused).
+    """
+    crs, stations = flight_stations(spec, stations_lla)
+    bounds = scene_bounds(spec, crs, stations)
+    layout = draw_layout(spec, bounds, crs)
+    return fly(out, spec, layout, bounds, Flight(stations, np.random.default_rng(spec.seed + 1)), progress)
+
+
+def fly(out, spec: SurveySpec, layout: Layout, bounds: tuple[float, float, float, float], flight: Flight,
+        progress: Callable[[int, int], None] | None = None) -> dict:
+    """Render ``flight`` over the scene of ``layout`` (under ``spec.sun``) into ``out``; returns the summary.
+
+    Writes ``images/SIM_*.JPG`` and ``truth/``: ``poses.json``, ``dsm.tif``, ``dtm.tif`` (float32 on the
+    DSM grid), ``ortho.tif`` (RGB uint8 on the texture grid: the shaded ground), ``tags.json``,
+    ``survey.json``; under a sun also ``albedo.tif`` (RGB uint8, unshaded) and ``shadow.tif`` (uint8,
+    1 in shadow), both on the texture grid; with GCPs ``gcp_list.txt`` and ``truth/gcps.json``.
+    """
+    out = Path(out)
+    crs = layout.texture_grid.crs
+    stations, rng = flight.stations, flight.rng
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(parents=True, exist_ok=True)
-    scene = make_scene(spec, bounds, crs)
+    scene = make_scene(spec, bounds, crs, layout)
     takeoff_z = float(_sample_heights(scene, stations[0, 0], stations[0, 1]))
-    shots = plan_shots(spec, crs, stations, takeoff_z, rng)
+    shots = plan_shots(spec, crs, stations, takeoff_z, rng, flight.start)
     camera = spec.camera
-    targets = place_targets(scene, stations, spec) if spec.gcps else []
+    over = stations if flight.targets_over is None else flight.targets_over
+    targets = place_targets(scene, over, spec) if spec.gcps else []
     dirs = pixel_rays(camera)
     for i, shot in enumerate(shots):
-        image = render(scene, camera, shot.pose, rng.uniform(0.85, 1.15), rng.uniform(0.15, 0.35),
-                       spec.noise_dn, rng, dirs)
+        gain = rng.uniform(0.85, 1.15)
+        if flight.gains is not None:
+            gain = gain * np.asarray(flight.gains, np.float32)
+        image = render(scene, camera, shot.pose, gain, rng.uniform(0.15, 0.35), spec.noise_dn, rng, dirs)
         write_photo(out / "images" / shot.name, image, shot, spec)
         if progress:
             progress(i + 1, len(shots))
@@ -515,6 +837,9 @@ def simulate(out, spec: SurveySpec = SurveySpec(), progress: Callable[[int, int]
     write_heights(out / "truth" / "dsm.tif", scene.dsm, scene.dsm_grid)
     write_heights(out / "truth" / "dtm.tif", scene.dtm, scene.dsm_grid)
     write_rgb(out / "truth" / "ortho.tif", scene.texture, scene.texture_grid)
+    if scene.albedo is not None:
+        write_rgb(out / "truth" / "albedo.tif", scene.albedo, scene.texture_grid)
+        write_mask(out / "truth" / "shadow.tif", scene.shade >= 128, scene.texture_grid)
     summary = {"crs": epsg, "photos": len(shots), "gsd_m": spec.gsd, "bounds": list(bounds),
                "takeoff_height": takeoff_z, "spec": asdict(spec)}
     tags = [{"image": s.name, "attitude": s.attitude, "tag_attitude": s.tag_attitude} for s in shots]
@@ -570,7 +895,11 @@ def _paint_target(scene: Scene, e: float, n: float) -> tuple[float, float]:
     r, c = int(round((g.top - n) / g.res)), int(round((e - g.left) / g.res))
     rows, cols = np.mgrid[-half:half, -half:half]
     white = (rows < 0) == (cols < 0)
-    scene.texture[r - half:r + half, c - half:c + half] = np.where(white[..., None], 245, 15).astype(np.uint8)
+    patch = (slice(r - half, r + half), slice(c - half, c + half))
+    scene.texture[patch] = np.where(white[..., None], 245, 15).astype(np.uint8)
+    if scene.albedo is not None:                              # under a sun: shaded like the ground
+        scene.albedo[patch] = scene.texture[patch]
+        scene.texture[patch] = shaded(scene.albedo[patch], scene.shade[patch])
     return g.left + c * g.res, g.top - r * g.res
 
 
