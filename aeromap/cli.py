@@ -216,10 +216,20 @@ def sort_command(src: Path, dest: Path, plots: Path | None, gap_s: float, move: 
 @click.option("--gcps", default=0, show_default=True,
               help="Paint N ground control targets and write OUT/gcp_list.txt (clicks with 0.7 px noise).")
 @click.option("--no-gps", is_flag=True, help="Photos without GPS (or any XMP): a kite's, a balloon's.")
+@click.option("--sun", nargs=2, type=float, default=None, metavar="AZ EL",
+              help="Sun azimuth (from north, clockwise) and elevation, degrees: shadows (truth/shadow.tif).")
+@click.option("--vehicles", default=0, show_default=True, help="Cars parked along the roads.")
+@click.option("--epoch-of", type=click.Path(path_type=Path), default=None, metavar="DIR",
+              help="Render a later epoch of the site simulated in DIR (its truth/survey.json): the same scene "
+                   "with --changes, the cars moved, another sun and light, shifted flight lines; --seed is the "
+                   "epoch's; truth/changes.tif marks what changed versus DIR.")
+@click.option("--changes", default=None, type=int, help="With --epoch-of: how many changes (default 5).")
+@click.pass_context
 @friendly_errors
-def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: float, buildings: int,
-             building_height: tuple[float, float], photo_size: tuple[int, int], gps_noise: tuple[float, float],
-             gcps: int, no_gps: bool) -> None:
+def simulate(ctx: click.Context, out: Path, seed: int, lines: int, photos_per_line: int, altitude: float,
+             buildings: int, building_height: tuple[float, float], photo_size: tuple[int, int],
+             gps_noise: tuple[float, float], gcps: int, no_gps: bool, sun: tuple[float, float] | None,
+             vehicles: int, epoch_of: Path | None, changes: int | None) -> None:
     """Render a synthetic survey with exact truth into OUT (images/ and truth/).
 
     \b
@@ -228,17 +238,45 @@ def simulate(out: Path, seed: int, lines: int, photos_per_line: int, altitude: f
                aeromap map kite/images -o kite/map --gcp kite/gcp_list.txt --checkpoints GCP02,GCP05
                aeromap simulate town/ --building-height 15 30 &&
                aeromap map town/images -o town/map --mode true --dsm town/truth/dsm.tif
+               aeromap simulate t0/ --sun 135 40 --vehicles 8 &&
+               aeromap simulate t1/ --epoch-of t0/ --changes 5 --seed 1
     """
+    from aeromap.errors import InputError
+
+    if epoch_of is not None:
+        fixed = [f"--{name.replace('_', '-')}" for name in ("lines", "photos_per_line", "altitude", "buildings",
+                                                            "building_height", "photo_size", "gps_noise", "gcps",
+                                                            "no_gps", "vehicles")
+                 if ctx.get_parameter_source(name) is not click.core.ParameterSource.DEFAULT]
+        if fixed:
+            raise InputError(f"{', '.join(fixed)}: an epoch takes its survey from {epoch_of}; "
+                             "only --seed, --sun and --changes are its own")
+        _simulate_epoch(out, epoch_of, 5 if changes is None else changes, seed, sun)
+        return
+    if changes is not None:
+        raise InputError("--changes: only with --epoch-of DIR (the survey to change)")
     from aeromap.simulate import SurveySpec
     from aeromap.simulate import simulate as run
 
     spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude,
                       buildings=buildings, building_height=building_height, image_width=photo_size[0],
                       image_height=photo_size[1], gps_sigma=gps_noise[0], gps_sigma_v=gps_noise[1], gcps=gcps,
-                      gps_tags=not no_gps)
+                      gps_tags=not no_gps, sun=sun, vehicles=vehicles)
     with StageProgress() as bars:
         summary = run(out, spec, progress=lambda i, n: bars("render", i, n))
     click.echo(f"{summary['photos']} photos in {out / 'images'}, truth in {out / 'truth'}")
+
+
+def _simulate_epoch(out: Path, epoch_of: Path, changes: int, seed: int, sun: tuple[float, float] | None) -> None:
+    from aeromap.epochs import simulate_epoch
+
+    with StageProgress() as bars:
+        summary = simulate_epoch(out, epoch_of, changes, seed, sun, progress=lambda i, n: bars("render", i, n))
+    epoch = summary["epoch"]
+    counts = ", ".join(f"{n} {op.replace('_', ' ')}" for op, n in sorted(epoch["counts"].items())) or "none"
+    click.echo(f"{summary['photos']} photos of {epoch_of} on {epoch['date'][:10]} in {out / 'images'} "
+               f"(sun {epoch['sun'][0]:.0f}° / {epoch['sun'][1]:.0f}°; {counts}); truth in {out / 'truth'}, "
+               f"what changed: {out / 'truth' / 'changes.tif'}")
 
 
 @main.command("simulate-panel")
