@@ -13,6 +13,11 @@ layout, so an epoch of an epoch builds on it: its persistent changes (buildings,
 where the cars stand) remain, while the new changes and ``changes.tif`` are relative to the epoch
 named by ``epoch_of``.
 
+``truth/ortho.tif`` is the ground under the epoch's sun (shadows), ``truth/albedo.tif`` the unshaded
+ground; the exposure and the season tint are the photos' (as a camera's white balance would be),
+not in either. A folder to re-fly must have been simulated along its spec's lawnmower (not from a
+flight plan's stations).
+
 Edits are JSON dicts: ``{"op": "add_building", "building": {…}}``, ``{"op": "remove_building",
 "uid": …}``, ``plant_tree`` / ``cut_tree`` (``tree`` / ``uid``), ``park_vehicle`` /
 ``remove_vehicle`` (``vehicle`` / ``uid``) and ``{"op": "plough", "field": k, "colour": [r, g, b],
@@ -35,8 +40,21 @@ from aeromap.errors import InputError
 from aeromap.geodesy import crs_name
 from aeromap.rasters import write_mask
 from aeromap.simulate import (
-    FLIGHT_START, Flight, Layout, SurveySpec, Tree, _Box, _line_distance, box_footprint, crown_footprint,
-    draw_layout, field_labels, flight_stations, fly, place_vehicles, road_mask,
+    FLIGHT_START,
+    Flight,
+    Layout,
+    SurveySpec,
+    Tree,
+    _Box,
+    _line_distance,
+    box_footprint,
+    crown_footprint,
+    draw_layout,
+    field_labels,
+    flight_stations,
+    fly,
+    place_vehicles,
+    road_mask,
 )
 
 #: Seed-sequence tags of an epoch's random streams: its changes, its light, its flight.

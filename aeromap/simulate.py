@@ -5,8 +5,14 @@ smooth terrain plus buildings and trees. A lawnmower flight of photos is ray-cas
 field with lens distortion, exposure, vignetting and noise; the photos carry EXIF GPS and DJI XMP
 tags with realistic noise. Everything is deterministic for a seed.
 
+The scene's objects (roads, buildings, trees, field cells, parked cars) are a :class:`Layout` drawn
+from the seed; the texture and the DSM are drawn from the layout, each object with noise of its own,
+so that editing the layout (:mod:`aeromap.epochs`) changes the rasters only at the objects edited.
+Under a sun (``SurveySpec.sun``) the DSM's shadows darken the texture.
+
 Written to ``OUT``: ``images/SIM_0001.JPG …`` and ``truth/{poses.json, dsm.tif, dtm.tif, ortho.tif,
-tags.json}`` (``tags.json``: the noise-free and the tagged attitude per photo).
+tags.json, survey.json}`` (``tags.json``: the noise-free and the tagged attitude per photo); under a
+sun also ``truth/albedo.tif`` (the unshaded ortho) and ``truth/shadow.tif`` (uint8, 1 in shadow).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from aeromap.cli import main
 from aeromap.epochs import apply_edits, read_survey, simulate_epoch
 from aeromap.errors import InputError
 from aeromap.geodesy import lla_to_world, utm_crs
-from aeromap.simulate import SurveySpec, crown_footprint, draw_layout, make_scene, shadow_heights, simulate
+from aeromap.simulate import SurveySpec, box_footprint, crown_footprint, draw_layout, make_scene, shadow_heights, simulate
 
 SPEC = SurveySpec(seed=5, lines=2, photos_per_line=4, image_width=400, image_height=300, texture_res=0.1,
                   buildings=6, trees=25, vehicles=6, sun=(135.0, 40.0))
@@ -60,16 +60,12 @@ def test_no_changes_same_sun_same_ortho_apart_from_the_cars(base, still):
     assert epoch["sun"] == list(SPEC.sun)
     left = {e["uid"] for e in epoch["changes"] if e["op"] == "remove_vehicle"}
     parked = [e["vehicle"] for e in epoch["changes"] if e["op"] == "park_vehicle"]
-    assert len(left) == SPEC.vehicles and len(parked) > 0
-    old = apply_edits(draw_layout(SPEC, tuple(json.loads((base / "truth" / "survey.json").read_text())["bounds"]),
-                                  utm_crs(SPEC.lat, SPEC.lon)), []).vehicles
-    assert all(np.hypot(v.e - p["e"], v.n - p["n"]) > 4 for v in old for p in parked)   # every car moved
+    layout = draw_layout(SPEC, tuple(read_survey(base)[0]["bounds"]), utm_crs(SPEC.lat, SPEC.lon))
+    assert left == {v.uid for v in layout.vehicles} and len(left) == SPEC.vehicles and parked
+    assert all(np.hypot(v.e - p["e"], v.n - p["n"]) > 4 for v in layout.vehicles for p in parked)   # all moved
     changed = band(still / "truth" / "changes.tif").astype(bool)
     cars = np.zeros_like(changed)
-    layout = draw_layout(SPEC, tuple(read_survey(base)[0]["bounds"]), utm_crs(SPEC.lat, SPEC.lon))
     for car in (*layout.vehicles, *apply_edits(layout, epoch["changes"]).vehicles):
-        from aeromap.simulate import box_footprint
-
         win, _, _, inside = box_footprint(layout.texture_grid, car)
         cars[win] |= inside
     np.testing.assert_array_equal(changed, cars)             # the truth: the cars' old and new places
@@ -150,8 +146,10 @@ def test_editing_one_tree_leaves_every_other_pixel(tmp_path):
     inside = np.zeros(layout.texture_grid.shape, bool)
     inside[win] = crown
     diff = np.any(a.texture != b.texture, axis=-1)
-    assert diff.any() and not (diff & ~inside).any()
-    assert np.array_equal(a.dsm == b.dsm, b.dsm == a.dsm) and (a.dsm != b.dsm).sum() > 0
+    assert diff.any() and not (diff & ~inside).any()         # the other trees' leaves are as they were
+    de, dn = layout.dsm_grid.centres()
+    crown = np.hypot(*np.meshgrid(de - tree.e, dn - tree.n)) < tree.radius
+    assert (a.dsm != b.dsm).any() and not ((a.dsm != b.dsm) & ~crown).any()
 
 
 def test_cli_round_trip_and_an_epoch_of_an_epoch(base, tmp_path):
