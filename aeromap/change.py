@@ -43,11 +43,13 @@ from rasterio.transform import Affine
 from rasterio.vrt import WarpedVRT
 from rasterio.windows import Window
 from sklearn.cluster import KMeans
+from scipy.stats import chi2
 from sklearn.decomposition import PCA
 
 from aeromap.errors import InputError
 from aeromap.files import atomic_path
 from aeromap.geodesy import geometry_to_lonlat
+from aeromap.irmad import Mad, Regression, fit_mad, fit_regression
 
 log = logging.getLogger(__name__)
 
@@ -67,18 +69,43 @@ PLAIN_CRS = "EPSG:3857"
 MAX_H = 16
 #: most k-means clusters
 MAX_K = 16
+#: relit pixels: most a band's log ratio departs from the mean of the three
+SHADOW_TINT = 0.3
+#: relit pixels: least local correlation of the texture
+RELIT_NCC = 0.5
+#: relit pixels: least excess of the red's log ratio over the blue's, in the direction of the
+#: change of light (a shadow's light is the blue sky's)
+SKYLIGHT = 0.1
+#: relit pixels: least change of light
+RELIT_FACTOR = 1.08
+#: relit pixels told by their colour alone: least change of light (a shadow halves the light or more)
+SHADOW_FACTOR = 1.6
 
 
 class Method(str, enum.Enum):
     CELIK = "celik"
     MULTISCALE = "multiscale"
+    IRMAD = "irmad"
+    LEARNT = "learnt"
+
+    @property
+    def statistical(self) -> bool:
+        """A chi-square of the pair decided by a graph cut (not PCA + k-means)."""
+        return self in (Method.IRMAD, Method.LEARNT)
 
 
 @dataclass(frozen=True, kw_only=True)
 class ChangeConfig:
     """Options of ``aeromap change``."""
 
-    method: Method = Method.MULTISCALE
+    method: Method = Method.IRMAD
+    # irmad, learnt: bands blurred by ``sigma`` px; change where the chi-square's no-change
+    # probability is below ``significance``, decided by a graph cut of ``smoothness``
+    sigma: float = 2.0
+    significance: float = 1e-4
+    smoothness: float = 2.0
+    shadows: bool = True        # irmad: a shadow come or gone (:func:`relit`) is not change
+    # celik, multiscale: PCA on h × h blocks, k-means, morphology
     h: int = 4                  # side of the neighbourhood blocks for PCA
     k: int = 4                  # k-means clusters; change = the cluster of highest mean difference
     variance: float = 0.9       # fraction of the variance the principal components keep
@@ -88,9 +115,17 @@ class ChangeConfig:
     sample_windows: int = 4     # windows the PCA and k-means are fitted on …
     sample_size: int = 1024     # … of at most this many pixels a side
     coregister: bool = True     # measure and remove a residual shift
+    # georeferenced inputs are compared on a grid no finer than this, metres: a car, a roof or
+    # a field is plain at it, and what the two dates' orthorectification leaves (walls leaning
+    # another way, centimetres of misregistration, crop rows) is not
+    finest_m: float = 0.25
 
     def __post_init__(self) -> None:
         """Refuse options out of range: :class:`InputError` naming the field and its value."""
+        try:
+            object.__setattr__(self, "method", Method(self.method))
+        except ValueError:
+            raise InputError(f"method={self.method!r}: should be one of {', '.join(m.value for m in Method)}") from None
         ranges = {"h": (1, MAX_H), "k": (2, MAX_K), "radius": (0, MARGIN), "min_area_px": (0, None),
                   "block": (64, None), "sample_windows": (1, None), "sample_size": (64, None)}
         for name, (low, high) in ranges.items():
@@ -100,6 +135,10 @@ class ChangeConfig:
                 raise InputError(f"{name}={value!r}: should be {expected}")
         if not 0 < self.variance <= 1:
             raise InputError(f"variance={self.variance!r}: should be a fraction in (0, 1]")
+        for name, low, high in (("sigma", 0.0, MARGIN / 3), ("significance", 1e-12, 0.5), ("smoothness", 0.0, 100.0)):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Real) or not low <= value <= high:
+                raise InputError(f"{name}={value!r}: should be a number from {low:g} to {high:g}")
 
 
 # ------------------------------------------------------------------------------ alignment
@@ -141,10 +180,22 @@ class Stack:
         return rgb, valid
 
 
-def open_stack(paths: list[Path]) -> Stack:
-    """Open the rasters onto the grid of the first one over their common area."""
+def raster_of(path: Path) -> Path:
+    """The raster an input names: itself, or the orthophoto of an ``aeromap map`` output folder."""
+    if not path.is_dir():
+        return path
+    ortho = path / "orthophoto.tif"
+    if not ortho.is_file():
+        raise InputError(f"{path}: a folder without orthophoto.tif (give an image, or an aeromap map output folder)")
+    return ortho
+
+
+def open_stack(paths: list[Path], finest: float = 0.0) -> Stack:
+    """Open the rasters (or map folders' orthophotos) onto the grid of the first one over their
+    common area, no finer than ``finest`` (CRS units, for georeferenced rasters)."""
     if len(paths) < 2:
         raise InputError("change detection needs at least two images")
+    paths = [raster_of(p) for p in paths]
     sources = []
     for path in paths:
         try:
@@ -158,7 +209,7 @@ def open_stack(paths: list[Path]) -> Stack:
         names = [p.name for p, g in zip(paths, georeferenced) if not g]
         raise InputError(f"{', '.join(names)}: not georeferenced, but the other images are")
     if all(georeferenced):
-        return _georeferenced_stack(paths, sources)
+        return _georeferenced_stack(paths, sources, finest)
     rows = min(s.height for s in sources)
     cols = min(s.width for s in sources)
     flip = Affine(1, 0, 0, 0, -1, 0)
@@ -167,7 +218,7 @@ def open_stack(paths: list[Path]) -> Stack:
     return Stack(readers, flip, None, (rows, cols))
 
 
-def _georeferenced_stack(paths, sources) -> Stack:
+def _georeferenced_stack(paths, sources, finest: float) -> Stack:
     from rasterio.warp import transform_bounds
 
     crs = sources[0].crs
@@ -176,39 +227,66 @@ def _georeferenced_stack(paths, sources) -> Stack:
                    min(b[2] for b in bounds), min(b[3] for b in bounds))
     if w >= e or s_ >= n:
         raise InputError(f"{', '.join(p.name for p in paths)}: the images do not overlap")
-    res = max(abs(sources[0].res[0]), abs(sources[0].res[1]))
+    native = max(abs(sources[0].res[0]), abs(sources[0].res[1]))
+    res = max(native, finest if sources[0].crs.is_projected else 0.0)
+    resampling = Resampling.average if res > 1.5 * native else Resampling.bilinear
     left, top = sources[0].bounds.left, sources[0].bounds.top      # snap to the first one's pixels
     w = left + np.ceil((w - left) / res - 1e-6) * res
     n = top - np.ceil((top - n) / res - 1e-6) * res
     cols, rows = int((e - w) / res + 1e-6), int((n - s_) / res + 1e-6)
     transform = Affine(res, 0, w, 0, -res, n)
     readers = [WarpedVRT(src, crs=crs, transform=transform, width=cols, height=rows,
-                         resampling=Resampling.bilinear) for src in sources]
+                         resampling=resampling) for src in sources]
     return Stack(readers, transform, crs, (rows, cols))
 
 
 def coregister(stack: Stack, size: int = 1024) -> None:
-    """Measure each later epoch's residual shift against the first on the central window
-    (phase correlation, sub-pixel) and re-open it shifted so that it lines up."""
+    """Measure each later epoch's residual shift against the first and re-open it shifted so
+    that it lines up: phase correlation (sub-pixel) over the whole common area at most ``size``
+    px a side, which finds the metres between two GPS-placed maps, then on the central window
+    at full resolution."""
     rows, cols = stack.shape
+    factor = max(1.0, max(rows, cols) / size)
+    coarse = (max(1, round(rows / factor)), max(1, round(cols / factor)))
     side = min(size, rows, cols)
-    window = Window((cols - side) // 2, (rows - side) // 2, side, side)
-    ref = cv2.cvtColor(stack.read(0, window)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
-    hann = cv2.createHanningWindow((side, side), cv2.CV_32F)
+    centre = Window((cols - side) // 2, (rows - side) // 2, side, side)
     stack.shifts_px = [(0.0, 0.0)]
     for i in range(1, len(stack.readers)):
-        img = cv2.cvtColor(stack.read(i, window)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
-        (dx, dy), response = cv2.phaseCorrelate(ref, img, hann)
-        if response < 0.05 or max(abs(dx), abs(dy)) > side / 4:
-            dx = dy = 0.0
+        dx, dy = _shift(_grey(stack, 0, None, coarse), _grey(stack, i, None, coarse), coarse[0] / 4, coarse[1] / 4)
+        dx, dy = dx * cols / coarse[1], dy * rows / coarse[0]
+        moved = Window(centre.col_off + round(dx), centre.row_off + round(dy), side, side)
+        fx, fy = _shift(_grey(stack, 0, centre), _grey(stack, i, moved), side / 8, side / 8)
+        dx, dy = round(dx) + fx, round(dy) + fy
         stack.shifts_px.append((float(dx), float(dy)))
         if abs(dx) > 0.05 or abs(dy) > 0.05:
             old = stack.readers[i]
             stack.readers[i] = WarpedVRT(old.src_dataset, src_crs=old.src_crs, src_transform=old.src_transform,
                                          crs=old.crs, transform=stack.transform * Affine.translation(dx, dy),
                                          width=stack.shape[1], height=stack.shape[0],
-                                         resampling=Resampling.bilinear)
+                                         resampling=old.resampling)
             old.close()
+
+
+def _grey(stack: Stack, i: int, window: Window | None, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Epoch ``i`` in grey (rows, cols) float32: a window, or the whole grid read at ``shape``."""
+    if window is not None:
+        rgb = stack.read(i, window)[0]
+    else:
+        with stack.lock:
+            data = stack.readers[i].read(out_shape=(stack.readers[i].count, *shape),
+                                         resampling=Resampling.average, masked=True)
+        bands = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
+        rgb = np.ascontiguousarray(np.moveaxis(bands.filled(0), 0, 2)).astype(np.uint8)
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def _shift(ref: np.ndarray, img: np.ndarray, max_dy: float, max_dx: float) -> tuple[float, float]:
+    """Phase-correlation shift (dx, dy) px of ``img`` against ``ref``; (0, 0) if unsure."""
+    hann = cv2.createHanningWindow((ref.shape[1], ref.shape[0]), cv2.CV_32F)
+    (dx, dy), response = cv2.phaseCorrelate(ref, img, hann)
+    if response < 0.05 or abs(dx) > max_dx or abs(dy) > max_dy:
+        return 0.0, 0.0
+    return dx, dy
 
 
 # ---------------------------------------------------------------------------- difference
@@ -319,6 +397,85 @@ class Classifier:
         return np.isin(np.argmin(distance, axis=0), self.change)
 
 
+def mad_bands(rgb: np.ndarray, sigma: float, grey: bool) -> np.ndarray:
+    """The bands IR-MAD compares, (rows, cols, p) float32: the RGB (p = 3) or, for grey images
+    (SAR, panchromatic), one band, blurred by ``sigma`` px."""
+    bands = rgb[..., :1] if grey else rgb
+    x = bands.astype(np.float32)
+    if sigma > 0:
+        x = cv2.GaussianBlur(x, (0, 0), sigma)
+    return x.reshape(rgb.shape[0], rgb.shape[1], -1)
+
+
+def context_bands(rgb: np.ndarray, sigma: float, grey: bool) -> np.ndarray:
+    """What the learnt model sees of the first date, (rows, cols, 2p + 1) float32: the bands
+    blurred by ``sigma`` and by 3 ``sigma`` + 2 px, and the grey levels' local contrast."""
+    near, far = mad_bands(rgb, sigma, grey), mad_bands(rgb, 3 * sigma + 2, grey)
+    contrast = _local_contrast(near.mean(axis=2), 3 * sigma + 2)
+    return np.dstack([near, far, contrast])
+
+
+def log_chi_square(model: Mad | Regression, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """log(χ² + ε) of two windows' features (rows, cols, ·) → (rows, cols) float32."""
+    z = model.chi_square(x.reshape(-1, x.shape[-1]), y.reshape(-1, y.shape[-1]))
+    return np.log(z + 1e-3 * model.bands).reshape(x.shape[:2])
+
+
+def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, window: int = 9) -> np.ndarray:
+    """Pixels (rows, cols) bool where the later RGB window ``b`` shows the ground of ``a``
+    under other light, a shadow come or gone. After the global per-band ``gains`` (3,), the
+    bands' log ratios move together by more than RELIT_FACTOR (each within SHADOW_TINT of their
+    mean), and either the change has the strength and colour of a shadow — more than
+    SHADOW_FACTOR, and as the shaded side is lit by the open sky alone, its red falls further
+    than its blue, by SKYLIGHT in log ratio — or the
+    local texture still correlates (normalised cross-correlation over ``window``² of the grey
+    levels above RELIT_NCC). New paint or a new roof changes the colour or the texture in
+    another way."""
+    x, y = (cv2.GaussianBlur(v.astype(np.float32), (0, 0), 1.0) + 8.0 for v in (a, b))
+    ratios = np.log(y / x) - np.log(gains)
+    level = ratios.mean(axis=2)
+    tint = np.max(np.abs(ratios - level[..., None]), axis=2)
+    lit = (np.abs(level) > np.log(RELIT_FACTOR)) & (tint < SHADOW_TINT)
+    skylight = (np.sign(level) * (ratios[..., 0] - ratios[..., 2]) > SKYLIGHT) & (np.abs(level) > np.log(SHADOW_FACTOR))
+    ga, gb = x.mean(axis=2), y.mean(axis=2)
+    box = lambda v: cv2.boxFilter(v, -1, (window, window))        # noqa: E731
+    ma, mb = box(ga), box(gb)
+    cov = box(ga * gb) - ma * mb
+    ncc = cov / np.sqrt(np.maximum(box(ga * ga) - ma * ma, 1e-3) * np.maximum(box(gb * gb) - mb * mb, 1e-3))
+    return lit & (skylight | (ncc > RELIT_NCC))
+
+
+@dataclass
+class GraphCut:
+    """Change where the pair's chi-square is improbable without change, decided as a whole: a
+    minimum cut of the pixel grid (PyMaxflow) whose data term is log(χ² / t), with t the
+    chi-square's ``significance`` quantile (the statistics are calibrated on the unchanged
+    majority, so one t holds for any site), and whose smoothness term joins 4-neighbours, so a
+    roof or a field flips as one and isolated pixels stay put. In place of k-means plus
+    morphology."""
+
+    log_threshold: float
+    smoothness: float
+
+    @classmethod
+    def fit(cls, model: Mad | Regression, config: ChangeConfig) -> GraphCut:
+        return cls(float(np.log(chi2.isf(config.significance, model.bands))), config.smoothness)
+
+    def predict(self, score: np.ndarray) -> np.ndarray:
+        """Change mask (rows, cols) of a log chi-square window."""
+        import maxflow
+
+        data = score - self.log_threshold
+        if data.max() <= 0:                  # nothing above the threshold: nothing to cut
+            return np.zeros(score.shape, bool)
+        graph = maxflow.Graph[float]()
+        nodes = graph.add_grid_nodes(score.shape)
+        graph.add_grid_edges(nodes, self.smoothness)
+        graph.add_grid_tedges(nodes, np.maximum(data, 0), np.maximum(-data, 0))
+        graph.maxflow()
+        return ~graph.get_grid_segments(nodes)
+
+
 def clean(mask: np.ndarray, radius: int, min_area_px: int) -> np.ndarray:
     """Opening then closing with a disc, then components smaller than ``min_area_px`` dropped."""
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
@@ -362,27 +519,64 @@ class Detector:
     def __init__(self, stack: Stack, config: ChangeConfig):
         self.stack, self.config = stack, config
         samples = _sample_windows(stack.shape, config.sample_windows, config.sample_size)
-        self.luts = [None] + [self._fit_lut(samples, i) for i in range(1, len(stack.readers))]
-        self.classifiers = [None] + [Classifier.fit([self.difference(w, i)[0] for w in samples], config)
-                                     for i in range(1, len(stack.readers))]
+        first = [stack.read(0, _padded(w)) for w in samples]
+        self.classifiers: list = [None]
+        self.models, self.gains, self.luts = [None], [None], [None]
+        if config.method.statistical:
+            self.grey = all(_is_grey(x) for x, _ in first)
+        for i in range(1, len(stack.readers)):
+            pairs = [(*a, *stack.read(i, _padded(w))) for a, w in zip(first, samples)]
+            if config.method.statistical:
+                self.grey = self.grey and all(_is_grey(b) for _, _, b, _ in pairs)
+                self.models.append(self._fit_model(pairs))
+                self.gains.append(_gains(pairs))
+            else:
+                self.luts.append(_lut(pairs))
+            if config.method.statistical:
+                self.classifiers.append(GraphCut.fit(self.models[i], config))
+            else:
+                self.classifiers.append(Classifier.fit([self._difference(*pair, i)[0] for pair in pairs], config))
 
-    def _fit_lut(self, samples: list[Window], i: int) -> np.ndarray:
-        """Histogram matching of epoch ``i`` onto the first, from the sample windows."""
-        pairs = [(self.stack.read(0, w), self.stack.read(i, w)) for w in samples]
-        first = np.concatenate([a[va & vb] for (a, va), (b, vb) in pairs])
-        later = np.concatenate([b[va & vb] for (a, va), (b, vb) in pairs])
-        return histogram_lut(first[None], later[None])
+    def _features(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's inputs of two RGB windows: (rows, cols, ·) each."""
+        sigma = self.config.sigma
+        first = context_bands if self.config.method is Method.LEARNT else mad_bands
+        return first(a, sigma, self.grey), mad_bands(b, sigma, self.grey)
+
+    def _fit_model(self, pairs: list[tuple], count: int = 50_000, seed: int = 0) -> Mad | Regression:
+        """IR-MAD, or the learnt model, of a later epoch against the first on a sample of the
+        sample windows' valid pixels (``pairs``: first RGB, its validity, later RGB, its
+        validity)."""
+        features = [self._features(a, b) for a, _, b, _ in pairs]
+        x = np.concatenate([fa[va & vb] for (fa, _), (_, va, _, vb) in zip(features, pairs)])
+        y = np.concatenate([fb[va & vb] for (_, fb), (_, va, _, vb) in zip(features, pairs)])
+        if len(x) == 0:
+            raise InputError("the images have no valid pixels in common")
+        pick = np.random.default_rng(seed).choice(len(x), min(len(x), count), replace=False)
+        fit = fit_regression if self.config.method is Method.LEARNT else fit_mad
+        return fit(x[pick], y[pick])
 
     def _difference(self, a, va, b, vb, i: int) -> tuple[np.ndarray, np.ndarray]:
         valid = va & vb
-        b = apply_lut(b, self.luts[i])
+        b = b.copy()
         b[~valid] = a[~valid]                       # no-data does not look like change
-        return difference(a, b, self.config.method), valid
+        if self.config.method.statistical:
+            model = self.models[i]
+            score = log_chi_square(model, *self._features(a, b))
+            if self.config.shadows and not self.grey:      # relit: what no change looks like, χ² = p
+                score[relit(a, b, self.gains[i])] = np.log(model.bands)
+            return score, valid
+        return difference(a, apply_lut(b, self.luts[i]), self.config.method), valid
 
     def difference(self, window: Window, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Difference of epoch ``i`` against the first over ``window`` padded by MARGIN."""
         padded = _padded(window)
         return self._difference(*self.stack.read(0, padded), *self.stack.read(i, padded), i)
+
+    def decide(self, diff: np.ndarray, valid: np.ndarray, i: int) -> np.ndarray:
+        """Change mask of a difference window: the graph cut (IR-MAD) or the classifier, then
+        morphology."""
+        return clean(self.classifiers[i].predict(diff) & valid, self.config.radius, self.config.min_area_px)
 
     def window_maps(self, window: Window, scale: float) -> tuple[list, list, list, tuple]:
         """Per later epoch: change mask, validity and difference over ``window`` (cropped), and
@@ -393,14 +587,32 @@ class Detector:
         masks, valids, diffs = [], [], []
         for i in range(1, len(self.stack.readers)):
             b, vb = self.stack.read(i, padded)
-            diff, valid = self._difference(a, va, b.copy(), vb, i)
-            raw = self.classifiers[i].predict(diff) & valid
-            masks.append(clean(raw, self.config.radius, self.config.min_area_px)[inner])
+            diff, valid = self._difference(a, va, b, vb, i)
+            masks.append(self.decide(diff, valid, i)[inner])
             valids.append(valid[inner])
             diffs.append(diff[inner])
         size = (max(1, round(window.width * scale)), max(1, round(window.height * scale)))
         thumbs = tuple(cv2.resize(x[inner], size, interpolation=cv2.INTER_AREA) for x in (a, b))
         return masks, valids, diffs, thumbs
+
+
+def _is_grey(rgb: np.ndarray) -> bool:
+    return bool(np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 1], rgb[..., 2]))
+
+
+def _gains(pairs: list[tuple]) -> np.ndarray:
+    """Median ratio (3,) of each band of the later epoch to the first's over the valid pixels
+    of ``pairs`` (first RGB, validity, later RGB, validity): the global change of light that
+    :func:`relit` discounts."""
+    ratios = np.concatenate([(b[va & vb] + 8.0) / (a[va & vb] + 8.0) for a, va, b, vb in pairs])
+    return np.median(ratios, axis=0) if len(ratios) else np.ones(3)
+
+
+def _lut(pairs: list[tuple]) -> np.ndarray:
+    """Histogram matching of the later epoch onto the first over the valid pixels of ``pairs``."""
+    first = np.concatenate([a[va & vb] for a, va, b, vb in pairs])
+    later = np.concatenate([b[va & vb] for a, va, b, vb in pairs])
+    return histogram_lut(first[None], later[None])
 
 
 def _write_mask(dst, window: Window, mask: np.ndarray, valid: np.ndarray) -> None:
@@ -481,7 +693,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    stack = open_stack(paths)
+    stack = open_stack(paths, config.finest_m)
     if config.coregister:
         coregister(stack)
     detector = Detector(stack, config)

@@ -414,26 +414,38 @@ def report_command(out: Path) -> None:
 @main.command()
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
-@click.option("--method", type=click.Choice(["multiscale", "celik"]), default="multiscale", show_default=True,
-              help="multiscale: colour + texture difference; celik: the published grey-level one.")
-@click.option("--h", "h", default=4, show_default=True, help="PCA neighbourhood side, px.")
-@click.option("--k", "k", default=4, show_default=True, help="k-means clusters.")
+@click.option("--method", type=click.Choice(["irmad", "learnt", "multiscale", "celik"]), default="irmad",
+              show_default=True,
+              help="irmad: IR-MAD chi-square and a graph cut, blind to shadows and to the light; learnt: the same "
+                   "with a small network that learns the later date from the first on the pair itself; "
+                   "multiscale: colour + texture difference, PCA + k-means; celik: the published grey-level one.")
+@click.option("--significance", type=float,
+              help="irmad, learnt: change where the probability of the pair's difference without change is "
+                   "below this (lower: fewer; default chosen by leave-one-set-out, see benchmarks/change.py).")
+@click.option("--smoothness", type=float,
+              help="irmad: the graph cut's weight between neighbours (higher: fewer, rounder changes).")
+@click.option("--h", "h", default=4, show_default=True, help="celik, multiscale: PCA neighbourhood side, px.")
+@click.option("--k", "k", default=4, show_default=True, help="celik, multiscale: k-means clusters.")
 @click.option("--min-area", "min_area", default=100, show_default=True, help="Smallest change kept, px.")
 @click.option("--no-coregister", is_flag=True, help="Trust the georeference: do not remove a residual shift.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @friendly_errors
-def change(images, out: Path, method, h, k, min_area, no_coregister, quiet) -> None:
-    """Detect changes between BEFORE AFTER [MORE ...] (orthophotos of one area, any CRS).
+def change(images, out: Path, method, significance, smoothness, h, k, min_area, no_coregister, quiet) -> None:
+    """Detect changes between BEFORE AFTER [MORE ...]: orthophotos of one area (any CRS) or
+    aeromap map output folders.
 
     \b
     Writes change.tif (1 change, 0 none, 255 no data), changes.geojson, before.png, after.png
     and report.json; with three or more images each later one is compared with the first
     (change_N.tif) and change.tif keeps what changed in all of them.
     Example:  aeromap change may.tif june.tif july.tif -o site_changes
+              aeromap change may/map june/map -o site_changes
     """
     from aeromap.change import ChangeConfig, Method, run_change
 
-    config = ChangeConfig(method=Method(method), h=h, k=k, min_area_px=min_area, coregister=not no_coregister)
+    chosen = {name: value for name, value in (("significance", significance), ("smoothness", smoothness)) if value is not None}
+    config = ChangeConfig(method=Method(method), h=h, k=k, min_area_px=min_area, coregister=not no_coregister,
+                          **chosen)
     with StageProgress(not quiet) as bars:
         report = run_change(list(images), out, config, lambda i, n: bars("change", i, n))
     shifts = ", ".join(f"({dx:+.2f}, {dy:+.2f}) px" for dx, dy in report["shifts_px"][1:])

@@ -149,3 +149,38 @@ class SurveyTruth:
             part = self.grid.slices(block.bounds)
             return part is not None and bool(np.all(test(self.above[part])))
         return select
+
+
+def mask_on(path, reference) -> np.ndarray:
+    """A truth mask (uint8 GeoTIFF, 1 = set) resampled onto the grid of the open raster
+    ``reference``: (rows, cols) bool, set where more than half of a cell is set."""
+    from rasterio.vrt import WarpedVRT
+
+    with rasterio.open(path) as src, WarpedVRT(src, crs=reference.crs, transform=reference.transform,
+                                               width=reference.width, height=reference.height,
+                                               resampling=Resampling.average, dtype="float32") as vrt:
+        return vrt.read(1) > 0.5
+
+
+def change_scores(change_tif, truth_tif, shadow_tifs: tuple = ()) -> dict:
+    """A change map (``aeromap change``'s change.tif) against the simulator's truth/changes.tif:
+    precision, recall, F1 over the valid cells; with the two epochs' truth/shadow.tif also the
+    share of the flagged area that only a moved shadow explains: flagged changes (connected
+    components) that touch no true change, where one epoch is in shadow and the other is not.
+    (A new building's own shadow is part of a true change, found or not.)"""
+    from aeromap.change import scores
+
+    with rasterio.open(change_tif) as ref:
+        found = ref.read(1)
+        truth = mask_on(truth_tif, ref)
+        moved = mask_on(shadow_tifs[0], ref) ^ mask_on(shadow_tifs[1], ref) if shadow_tifs else None
+    valid = found != 255
+    flagged = (found == 1) & valid
+    out = scores(flagged, truth, valid)
+    if moved is not None:
+        count, labels = cv2.connectedComponents(flagged.astype(np.uint8), connectivity=8)
+        real = np.zeros(count, bool)
+        real[np.unique(labels[flagged & truth])] = True
+        false_alone = flagged & ~real[labels]
+        out["shadow_share"] = float(np.sum(false_alone & moved)) / max(int(flagged.sum()), 1)
+    return out
