@@ -1,24 +1,29 @@
 """Change detection between orthophotos of the same area on different dates.
 
-Steps (the surveillance seed, after Celik 2009): bring the rasters onto one grid over their
-common area (rasterio ``WarpedVRT``), measure and remove the residual shift (phase correlation),
-match each later image's histograms to the first, take a difference image, project each pixel's
-h × h neighbourhood onto the principal components of the difference blocks, cluster with k-means
-(the change class is the cluster with the highest mean difference), then opening, closing and a
-minimum area.
+The inputs (rasters in any CRS, or ``aeromap map`` output folders) are brought onto one grid over
+their common area (rasterio ``WarpedVRT``; georeferenced ones no finer than ``finest_m``), and
+each later epoch is co-registered to the first: a similarity from SIFT matches (two GPS-placed
+maps differ by metres and a fraction of a degree), refined by phase correlation.
 
-Two difference images (``Method``):
+Four methods (``Method``):
 
-* ``celik`` — the published one: grey levels, histogram equalisation and a 5 × 5 Gaussian blur,
-  absolute difference;
-* ``multiscale`` (default) — colour and texture: the CIE Lab distance after histogram matching
-  at three scales (σ = 1, 2 px, and 4 px on a half-resolution copy) plus the difference of local
-  contrast, each normalised by its median, then blurred. The same PCA + k-means classifier
-  follows; besides the highest cluster, any cluster far above the typical difference is change.
+* ``irmad`` (default) — IR-MAD (:mod:`aeromap.irmad`, Nielsen 2007) gives each pixel a
+  chi-square that does not see a linear change of the light; a shadow come or gone
+  (:func:`relit`) is set to what no change looks like; a graph cut (:class:`GraphCut`) decides
+  each roof or field as a whole where the chi-square is improbable without change;
+* ``learnt`` — the same, with a small network that learns the later date from the first on the
+  pair's own unchanged majority in place of IR-MAD's linear transform;
+* ``celik`` — the published one (Celik 2009): grey levels, histogram equalisation, a 5 × 5
+  Gaussian blur, absolute difference, PCA on h × h blocks + k-means (the change class is the
+  cluster with the highest mean difference), opening, closing, a minimum area;
+* ``multiscale`` — the CIE Lab distance after histogram matching at three scales plus the
+  difference of local contrast, then the same PCA + k-means; besides the highest cluster, any
+  cluster far above the typical difference is change.
 
-Everything runs window by window (with a margin for the filters, two windows at a time), so
-memory does not grow with the rasters; histogram matching, PCA and k-means are fitted once on a
-sample of windows.
+Their parameters, and the choice of the default, are made by leave-one-set-out over every
+labelled set (``benchmarks/change.py --scores``). Everything runs window by window (with a margin
+for the filters, two windows at a time), so memory does not grow with the rasters; the models
+are fitted once on a sample of windows.
 """
 
 from __future__ import annotations
@@ -42,8 +47,8 @@ from rasterio.errors import NotGeoreferencedWarning
 from rasterio.transform import Affine
 from rasterio.vrt import WarpedVRT
 from rasterio.windows import Window
-from sklearn.cluster import KMeans
 from scipy.stats import chi2
+from sklearn.cluster import KMeans
 from sklearn.decomposition import PCA
 
 from aeromap.errors import InputError
@@ -78,6 +83,8 @@ RELIT_NCC = 0.5
 SKYLIGHT = 0.1
 #: relit pixels: least change of light
 RELIT_FACTOR = 1.08
+#: relit pixels: the shaded side is darker than this share of its epoch's median grey level
+SHADOW_DARK = 0.75
 #: relit pixels told by their colour alone: least change of light (a shadow halves the light or more)
 SHADOW_FACTOR = 1.6
 
@@ -101,8 +108,8 @@ class ChangeConfig:
     method: Method = Method.IRMAD
     # irmad, learnt: bands blurred by ``sigma`` px; change where the chi-square's no-change
     # probability is below ``significance``, decided by a graph cut of ``smoothness``
-    sigma: float = 2.0
-    significance: float = 1e-4
+    sigma: float = 1.0
+    significance: float = 1e-2
     smoothness: float = 2.0
     shadows: bool = True        # irmad: a shadow come or gone (:func:`relit`) is not change
     # celik, multiscale: PCA on h × h blocks, k-means, morphology
@@ -153,7 +160,11 @@ class Stack:
     crs: object | None           # None for plain images
     shape: tuple[int, int]
     shifts_px: list[tuple[float, float]] = field(default_factory=list)
+    rotations_deg: list[float] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)    # GDAL handles are not thread-safe
+
+    def __post_init__(self) -> None:
+        self.base_transforms = [r.transform for r in self.readers]     # the grid each reader was opened on
 
     @property
     def pixel_area_m2(self) -> float:
@@ -241,30 +252,59 @@ def _georeferenced_stack(paths, sources, finest: float) -> Stack:
 
 
 def coregister(stack: Stack, size: int = 1024) -> None:
-    """Measure each later epoch's residual shift against the first and re-open it shifted so
-    that it lines up: phase correlation (sub-pixel) over the whole common area at most ``size``
-    px a side, which finds the metres between two GPS-placed maps, then on the central window
-    at full resolution."""
+    """Measure how each later epoch sits against the first and re-open it so that it lines up.
+
+    Two GPS-placed maps differ by a similarity (metres of shift, a fraction of a degree of
+    rotation, a little scale): it is estimated from SIFT matches over the whole common area read
+    at most 2 × ``size`` px a side (RANSAC), or, with too few matches, by phase correlation
+    there. Then phase correlation (sub-pixel) on the central window at full resolution refines
+    the shift."""
     rows, cols = stack.shape
-    factor = max(1.0, max(rows, cols) / size)
+    factor = max(1.0, max(rows, cols) / (2 * size))
     coarse = (max(1, round(rows / factor)), max(1, round(cols / factor)))
     side = min(size, rows, cols)
     centre = Window((cols - side) // 2, (rows - side) // 2, side, side)
-    stack.shifts_px = [(0.0, 0.0)]
+    stack.shifts_px, stack.rotations_deg = [(0.0, 0.0)], [0.0]
+    ref = _grey(stack, 0, None, coarse)
     for i in range(1, len(stack.readers)):
-        dx, dy = _shift(_grey(stack, 0, None, coarse), _grey(stack, i, None, coarse), coarse[0] / 4, coarse[1] / 4)
-        dx, dy = dx * cols / coarse[1], dy * rows / coarse[0]
-        moved = Window(centre.col_off + round(dx), centre.row_off + round(dy), side, side)
-        fx, fy = _shift(_grey(stack, 0, centre), _grey(stack, i, moved), side / 8, side / 8)
-        dx, dy = round(dx) + fx, round(dy) + fy
-        stack.shifts_px.append((float(dx), float(dy)))
-        if abs(dx) > 0.05 or abs(dy) > 0.05:
-            old = stack.readers[i]
-            stack.readers[i] = WarpedVRT(old.src_dataset, src_crs=old.src_crs, src_transform=old.src_transform,
-                                         crs=old.crs, transform=stack.transform * Affine.translation(dx, dy),
-                                         width=stack.shape[1], height=stack.shape[0],
-                                         resampling=old.resampling)
-            old.close()
+        img = _grey(stack, i, None, coarse)
+        to_grid = Affine.scale(cols / coarse[1], rows / coarse[0])
+        moved = to_grid * _similarity(ref, img) * ~to_grid           # grid px of the first → of epoch i
+        _reopen(stack, i, moved)
+        fx, fy = _shift(_grey(stack, 0, centre), _grey(stack, i, centre), side / 8, side / 8)
+        moved = moved * Affine.translation(fx, fy)
+        _reopen(stack, i, moved)
+        stack.shifts_px.append((float(moved.c), float(moved.f)))
+        stack.rotations_deg.append(float(np.degrees(np.arctan2(moved.d, moved.a))))
+
+
+def _similarity(ref: np.ndarray, img: np.ndarray, least: int = 12) -> Affine:
+    """The similarity that takes pixel (col, row) of grey ``ref`` to the same ground in grey
+    ``img`` (both (rows, cols) float32): SIFT, ratio test, RANSAC; failing that the phase
+    correlation's shift (or none)."""
+    sift = cv2.SIFT_create(4000)
+    k1, d1 = sift.detectAndCompute(np.clip(ref, 0, 255).astype(np.uint8), None)
+    k2, d2 = sift.detectAndCompute(np.clip(img, 0, 255).astype(np.uint8), None)
+    if d1 is not None and d2 is not None and len(k1) >= least and len(k2) >= least:
+        pairs = cv2.BFMatcher().knnMatch(d1, d2, k=2)
+        good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < 0.8 * n.distance]
+        if len(good) >= least:
+            a = np.float32([k1[m.queryIdx].pt for m in good])
+            b = np.float32([k2[m.trainIdx].pt for m in good])
+            m, inliers = cv2.estimateAffinePartial2D(a, b, ransacReprojThreshold=2.0)
+            if m is not None and int(inliers.sum()) >= least:
+                return Affine(*m[0], *m[1])
+    dx, dy = _shift(ref, img, ref.shape[0] / 4, ref.shape[1] / 4)
+    return Affine.translation(dx, dy)
+
+
+def _reopen(stack: Stack, i: int, moved: Affine) -> None:
+    """Re-open epoch ``i`` so that grid pixel (col, row) shows what was at ``moved`` · (col, row)."""
+    old = stack.readers[i]
+    stack.readers[i] = WarpedVRT(old.src_dataset, src_crs=old.src_crs, src_transform=old.src_transform,
+                                 crs=old.crs, transform=stack.base_transforms[i] * moved,
+                                 width=stack.shape[1], height=stack.shape[0], resampling=old.resampling)
+    old.close()
 
 
 def _grey(stack: Stack, i: int, window: Window | None, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -421,11 +461,14 @@ def log_chi_square(model: Mad | Regression, x: np.ndarray, y: np.ndarray) -> np.
     return np.log(z + 1e-3 * model.bands).reshape(x.shape[:2])
 
 
-def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, window: int = 9) -> np.ndarray:
+def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float, float] | None = None,
+          window: int = 9) -> np.ndarray:
     """Pixels (rows, cols) bool where the later RGB window ``b`` shows the ground of ``a``
     under other light, a shadow come or gone. After the global per-band ``gains`` (3,), the
     bands' log ratios move together by more than RELIT_FACTOR (each within SHADOW_TINT of their
-    mean), and either the change has the strength and colour of a shadow — more than
+    mean), the darker of the two is dark — below SHADOW_DARK × its epoch's median grey level
+    (``medians``; default: each window's own) — and either the change has the strength and
+    colour of a shadow — more than
     SHADOW_FACTOR, and as the shaded side is lit by the open sky alone, its red falls further
     than its blue, by SKYLIGHT in log ratio — or the
     local texture still correlates (normalised cross-correlation over ``window``² of the grey
@@ -435,9 +478,11 @@ def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, window: int = 9) -> n
     ratios = np.log(y / x) - np.log(gains)
     level = ratios.mean(axis=2)
     tint = np.max(np.abs(ratios - level[..., None]), axis=2)
-    lit = (np.abs(level) > np.log(RELIT_FACTOR)) & (tint < SHADOW_TINT)
-    skylight = (np.sign(level) * (ratios[..., 0] - ratios[..., 2]) > SKYLIGHT) & (np.abs(level) > np.log(SHADOW_FACTOR))
     ga, gb = x.mean(axis=2), y.mean(axis=2)
+    ma, mb = medians if medians is not None else (float(np.median(ga)), float(np.median(gb)))
+    shaded = np.where(level < 0, gb / mb, ga / ma)
+    lit = (np.abs(level) > np.log(RELIT_FACTOR)) & (tint < SHADOW_TINT) & (shaded < SHADOW_DARK)
+    skylight = (np.sign(level) * (ratios[..., 0] - ratios[..., 2]) > SKYLIGHT) & (np.abs(level) > np.log(SHADOW_FACTOR))
     box = lambda v: cv2.boxFilter(v, -1, (window, window))        # noqa: E731
     ma, mb = box(ga), box(gb)
     cov = box(ga * gb) - ma * mb
@@ -521,7 +566,7 @@ class Detector:
         samples = _sample_windows(stack.shape, config.sample_windows, config.sample_size)
         first = [stack.read(0, _padded(w)) for w in samples]
         self.classifiers: list = [None]
-        self.models, self.gains, self.luts = [None], [None], [None]
+        self.models, self.gains, self.medians, self.luts = [None], [None], [None], [None]
         if config.method.statistical:
             self.grey = all(_is_grey(x) for x, _ in first)
         for i in range(1, len(stack.readers)):
@@ -530,6 +575,7 @@ class Detector:
                 self.grey = self.grey and all(_is_grey(b) for _, _, b, _ in pairs)
                 self.models.append(self._fit_model(pairs))
                 self.gains.append(_gains(pairs))
+                self.medians.append(_median_greys(pairs))
             else:
                 self.luts.append(_lut(pairs))
             if config.method.statistical:
@@ -564,7 +610,7 @@ class Detector:
             model = self.models[i]
             score = log_chi_square(model, *self._features(a, b))
             if self.config.shadows and not self.grey:      # relit: what no change looks like, χ² = p
-                score[relit(a, b, self.gains[i])] = np.log(model.bands)
+                score[relit(a, b, self.gains[i], self.medians[i])] = np.log(model.bands)
             return score, valid
         return difference(a, apply_lut(b, self.luts[i]), self.config.method), valid
 
@@ -606,6 +652,14 @@ def _gains(pairs: list[tuple]) -> np.ndarray:
     :func:`relit` discounts."""
     ratios = np.concatenate([(b[va & vb] + 8.0) / (a[va & vb] + 8.0) for a, va, b, vb in pairs])
     return np.median(ratios, axis=0) if len(ratios) else np.ones(3)
+
+
+def _median_greys(pairs: list[tuple]) -> tuple[float, float]:
+    """The median grey level (+ 8, as :func:`relit` sees it) of the first and the later epoch
+    over the valid pixels of ``pairs``."""
+    grey = [np.concatenate([x[va & vb].mean(axis=1) for x, va, vb in ((p[k], p[1], p[3]) for p in pairs)])
+            for k in (0, 2)]
+    return tuple(float(np.median(g)) + 8.0 if len(g) else 128.0 for g in grey)
 
 
 def _lut(pairs: list[tuple]) -> np.ndarray:
@@ -689,7 +743,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     ``change_<i>.tif``, and ``change.tif`` is their AND: a change must persist in every later
     epoch, so a shadow or a car seen once drops out.
     """
-    paths = [Path(p) for p in paths]
+    paths = [raster_of(Path(p)) for p in paths]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -736,6 +790,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
         "georeferenced": stack.crs is not None, "crs": str(stack.crs) if stack.crs else None,
         "shape": list(stack.shape), "pixel_size": res,
         "shifts_px": stack.shifts_px, "shifts_m": [(dx * res, dy * res) for dx, dy in stack.shifts_px],
+        "rotations_deg": stack.rotations_deg,
         "pixels_valid": valid_px, "pixels_changed": changed,
         "changed_area_m2": changed * stack.pixel_area_m2, "changes": len(polygons),
         "seconds": round(time.perf_counter() - start, 2),

@@ -443,7 +443,8 @@ def change(images, out: Path, method, significance, smoothness, h, k, min_area, 
     """
     from aeromap.change import ChangeConfig, Method, run_change
 
-    chosen = {name: value for name, value in (("significance", significance), ("smoothness", smoothness)) if value is not None}
+    given = {"significance": significance, "smoothness": smoothness}
+    chosen = {name: value for name, value in given.items() if value is not None}
     config = ChangeConfig(method=Method(method), h=h, k=k, min_area_px=min_area, coregister=not no_coregister,
                           **chosen)
     with StageProgress(not quiet) as bars:

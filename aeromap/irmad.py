@@ -138,7 +138,7 @@ def fit_regression(x: np.ndarray, y: np.ndarray, rounds: int = 2, seed: int = 0)
         scale = y[keep].std(axis=0) + 1e-6
         with warnings.catch_warnings():                      # 60 epochs are plenty for a few weights
             warnings.simplefilter("ignore", ConvergenceWarning)
-            model.fit(x[keep], y[keep] / scale)
+            model.fit(x[keep], np.squeeze(y[keep] / scale, axis=1) if p == 1 else y[keep] / scale)
         residual = y - model.predict(x).reshape(y.shape) * scale
         variance = _robust_variance(residual)
         inliers = np.sum(residual**2 / variance, axis=1) < chi2.ppf(0.99, p)

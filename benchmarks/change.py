@@ -69,9 +69,9 @@ def large_pair(folder: Path, mpx: float) -> tuple[Path, Path]:
 
 #: the leave-one-set-out grids of the statistical methods (the rest of ChangeConfig stays at its defaults)
 GRIDS = {
-    Method.IRMAD: [dict(significance=a, smoothness=l, shadows=s)
-                   for a in (1e-2, 1e-4) for l in (1.0, 2.0) for s in (False, True)],
-    Method.LEARNT: [dict(significance=a, smoothness=2.0, shadows=False) for a in (1e-2, 1e-4)],
+    Method.IRMAD: [dict(significance=a, sigma=sigma, shadows=s)
+                   for a in (1e-2, 1e-4) for sigma in (1.0, 2.0) for s in (False, True)],
+    Method.LEARNT: [dict(significance=a, sigma=1.0, shadows=s) for a in (1e-2, 1e-4) for s in (False, True)],
 }
 
 
@@ -130,23 +130,24 @@ def benchmark_sets() -> dict[str, list]:
 
 
 def simulated_epochs(folder: Path) -> list[tuple]:
-    """Two simulated sites, each flown on two dates and mapped by ``aeromap map`` (full mode):
-    (before map, after map, truth/changes.tif)."""
+    """Two simulated sites, each flown on two dates and mapped by ``aeromap map --mode true``
+    (the true orthophoto puts each roof on its footprint, so walls leaning another way on
+    another flight are not change): (before map, after map, truth/changes.tif)."""
     from aeromap.epochs import simulate_epoch
-    from aeromap.pipeline import MapConfig, run_map
+    from aeromap.pipeline import MapConfig, Mode, run_map
     from aeromap.simulate import SurveySpec, simulate
 
     pairs = []
     for seed in (10, 11):
         site = folder / f"site{seed}"
         base, later = site / "t0", site / "t1"
-        if not (later / "map" / "orthophoto.tif").exists():
+        if not (later / "true_map" / "orthophoto.tif").exists():
             simulate(base, SurveySpec(seed=seed, lines=3, photos_per_line=8, image_width=800, image_height=600,
                                       sun=(135.0, 40.0), vehicles=8))
             simulate_epoch(later, base, changes=6, seed=seed + 1)
             for epoch in (base, later):
-                run_map(epoch / "images", epoch / "map", MapConfig())
-        pairs.append((base / "map", later / "map", later / "truth" / "changes.tif"))
+                run_map(epoch / "images", epoch / "true_map", MapConfig(mode=Mode.TRUE))
+        pairs.append((base / "true_map", later / "true_map", later / "truth" / "changes.tif"))
     return pairs
 
 

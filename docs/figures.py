@@ -7,6 +7,7 @@
     python docs/figures.py live OUT.jpg PHOTOS_DIR N...           # the live map after N photos
     python docs/figures.py true OUT.jpg SURVEY LABEL=ORTHO.tif...  # crops around the tallest roofs
     python docs/figures.py serve OUT.jpg URL UUID                 # aeromap serve's web app, a task's map open
+    python docs/figures.py change OUT.jpg CHANGE_DIR TRUTH.tif    # before | after, changes found and true
 """
 
 from __future__ import annotations
@@ -200,8 +201,22 @@ def _crop_around(path: str, e: float, n: float, half_m: float, label: str, px: i
     return rgb
 
 
+def change(out: str, folder: str, truth: str, width: int = 1400) -> None:
+    """``aeromap change``'s before.png and after.png side by side; on the after, the true
+    changes (simulator's truth/changes.tif) tinted green under the red outlines of those found."""
+    from aeromap.judge import mask_on
+
+    before, after = (cv2.imread(str(Path(folder) / name)) for name in ("before.png", "after.png"))
+    with rasterio.open(Path(folder) / "change.tif") as ref:
+        true = mask_on(truth, ref).astype(np.uint8)
+    true = cv2.resize(true, (after.shape[1], after.shape[0]), interpolation=cv2.INTER_NEAREST).astype(bool)
+    after[true] = (0.5 * after[true] + (0, 110, 0)).astype(np.uint8)
+    pair = np.hstack([before, np.full((before.shape[0], 8, 3), 255, np.uint8), after])
+    pair = cv2.resize(pair, (width, round(pair.shape[0] * width / pair.shape[1])), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(out, pair, [cv2.IMWRITE_JPEG_QUALITY, 88])
+
+
 if __name__ == "__main__":
     commands = {"ortho": main, "crop": crop, "digits": digits, "viewer": viewer, "live": live, "true": true,
-                "report": report,
-                "serve": serve}
+                "report": report, "serve": serve, "change": change}
     commands[sys.argv[1]](*sys.argv[2:]) if sys.argv[1:] and sys.argv[1] in commands else sys.exit(__doc__)

@@ -98,7 +98,7 @@ def test_relit_tells_a_shadow_from_a_new_surface():
     from aeromap.change import relit
 
     rng = np.random.default_rng(0)
-    ground = cv2.resize(rng.uniform(60, 200, (40, 40, 3)).astype(np.float32), (160, 160))
+    ground = cv2.resize(rng.uniform(100, 170, (40, 40, 3)).astype(np.float32), (160, 160))
     ground = np.clip(ground + rng.normal(0, 12, ground.shape), 0, 255).astype(np.uint8)
     inside = (slice(50, 110), slice(50, 110))
     core = (slice(56, 104), slice(56, 104))
