@@ -614,11 +614,6 @@ class Detector:
             return score, valid
         return difference(a, apply_lut(b, self.luts[i]), self.config.method), valid
 
-    def difference(self, window: Window, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Difference of epoch ``i`` against the first over ``window`` padded by MARGIN."""
-        padded = _padded(window)
-        return self._difference(*self.stack.read(0, padded), *self.stack.read(i, padded), i)
-
     def decide(self, diff: np.ndarray, valid: np.ndarray, i: int) -> np.ndarray:
         """Change mask of a difference window: the graph cut (IR-MAD) or the classifier, then
         morphology."""
