@@ -74,6 +74,8 @@ PLAIN_CRS = "EPSG:3857"
 MAX_H = 16
 #: most k-means clusters
 MAX_K = 16
+#: relit pixels: added to every band before ratios are taken (dark pixels' noise stays small)
+DARK_OFFSET = 8.0
 #: relit pixels: most a band's log ratio departs from the mean of the three
 SHADOW_TINT = 0.3
 #: relit pixels: least local correlation of the texture
@@ -183,12 +185,17 @@ class Stack:
             return rgb, valid
         with self.lock:
             data = self.readers[i].read(window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
-        bands = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
+        bands = _three_bands(data)
         inner = (slice(r0 - int(window.row_off), r1 - int(window.row_off)),
                  slice(c0 - int(window.col_off), c1 - int(window.col_off)))
         rgb[inner] = np.moveaxis(bands.filled(0), 0, 2)
         valid[inner] = ~np.ma.getmaskarray(bands).any(axis=0)
         return rgb, valid
+
+
+def _three_bands(data: np.ma.MaskedArray) -> np.ma.MaskedArray:
+    """The first three bands of a (bands, rows, cols) read, a single band repeated thrice."""
+    return data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
 
 
 def raster_of(path: Path) -> Path:
@@ -315,8 +322,7 @@ def _grey(stack: Stack, i: int, window: Window | None, shape: tuple[int, int] | 
         with stack.lock:
             data = stack.readers[i].read(out_shape=(stack.readers[i].count, *shape),
                                          resampling=Resampling.average, masked=True)
-        bands = data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
-        rgb = np.ascontiguousarray(np.moveaxis(bands.filled(0), 0, 2)).astype(np.uint8)
+        rgb = np.ascontiguousarray(np.moveaxis(_three_bands(data).filled(0), 0, 2)).astype(np.uint8)
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
 
 
@@ -474,7 +480,7 @@ def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float,
     local texture still correlates (normalised cross-correlation over ``window``² of the grey
     levels above RELIT_NCC). New paint or a new roof changes the colour or the texture in
     another way."""
-    x, y = (cv2.GaussianBlur(v.astype(np.float32), (0, 0), 1.0) + 8.0 for v in (a, b))
+    x, y = (cv2.GaussianBlur(v.astype(np.float32), (0, 0), 1.0) + DARK_OFFSET for v in (a, b))
     ratios = np.log(y / x) - np.log(gains)
     level = ratios.mean(axis=2)
     tint = np.max(np.abs(ratios - level[..., None]), axis=2)
@@ -484,9 +490,9 @@ def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float,
     lit = (np.abs(level) > np.log(RELIT_FACTOR)) & (tint < SHADOW_TINT) & (shaded < SHADOW_DARK)
     skylight = (np.sign(level) * (ratios[..., 0] - ratios[..., 2]) > SKYLIGHT) & (np.abs(level) > np.log(SHADOW_FACTOR))
     box = lambda v: cv2.boxFilter(v, -1, (window, window))        # noqa: E731
-    ma, mb = box(ga), box(gb)
-    cov = box(ga * gb) - ma * mb
-    ncc = cov / np.sqrt(np.maximum(box(ga * ga) - ma * ma, 1e-3) * np.maximum(box(gb * gb) - mb * mb, 1e-3))
+    mean_a, mean_b = box(ga), box(gb)
+    cov = box(ga * gb) - mean_a * mean_b
+    ncc = cov / np.sqrt(np.maximum(box(ga * ga) - mean_a**2, 1e-3) * np.maximum(box(gb * gb) - mean_b**2, 1e-3))
     return lit & (skylight | (ncc > RELIT_NCC))
 
 
@@ -576,11 +582,9 @@ class Detector:
                 self.models.append(self._fit_model(pairs))
                 self.gains.append(_gains(pairs))
                 self.medians.append(_median_greys(pairs))
-            else:
-                self.luts.append(_lut(pairs))
-            if config.method.statistical:
                 self.classifiers.append(GraphCut.fit(self.models[i], config))
             else:
+                self.luts.append(_lut(pairs))
                 self.classifiers.append(Classifier.fit([self._difference(*pair, i)[0] for pair in pairs], config))
 
     def _features(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -645,16 +649,15 @@ def _gains(pairs: list[tuple]) -> np.ndarray:
     """Median ratio (3,) of each band of the later epoch to the first's over the valid pixels
     of ``pairs`` (first RGB, validity, later RGB, validity): the global change of light that
     :func:`relit` discounts."""
-    ratios = np.concatenate([(b[va & vb] + 8.0) / (a[va & vb] + 8.0) for a, va, b, vb in pairs])
+    ratios = np.concatenate([(b[va & vb] + DARK_OFFSET) / (a[va & vb] + DARK_OFFSET) for a, va, b, vb in pairs])
     return np.median(ratios, axis=0) if len(ratios) else np.ones(3)
 
 
 def _median_greys(pairs: list[tuple]) -> tuple[float, float]:
-    """The median grey level (+ 8, as :func:`relit` sees it) of the first and the later epoch
-    over the valid pixels of ``pairs``."""
-    grey = [np.concatenate([x[va & vb].mean(axis=1) for x, va, vb in ((p[k], p[1], p[3]) for p in pairs)])
-            for k in (0, 2)]
-    return tuple(float(np.median(g)) + 8.0 if len(g) else 128.0 for g in grey)
+    """The median grey level (+ DARK_OFFSET, as :func:`relit` sees it) of the first and the
+    later epoch over the valid pixels of ``pairs``."""
+    greys = [np.concatenate([p[k][p[1] & p[3]].mean(axis=1) for p in pairs]) for k in (0, 2)]
+    return tuple(float(np.median(g)) + DARK_OFFSET if len(g) else 128.0 for g in greys)
 
 
 def _lut(pairs: list[tuple]) -> np.ndarray:

@@ -58,6 +58,13 @@ def _weighted_covariances(x: np.ndarray, y: np.ndarray, w: np.ndarray):
     return mx, my, (xc * w[:, None]).T @ xc + ridge, (yc * w[:, None]).T @ yc + ridge, (xc * w[:, None]).T @ yc
 
 
+def _truncation_factor(p: int, quantile: float) -> float:
+    """What the covariance of the pixels whose chi-square (p degrees) is below its ``quantile``
+    must be multiplied by to be the whole distribution's: P(χ²ₚ < t) / P(χ²ₚ₊₂ < t)."""
+    cut = chi2.ppf(quantile, p)
+    return float(chi2.cdf(cut, p) / chi2.cdf(cut, p + 2))
+
+
 def _robust_variance(variates: np.ndarray, quantile: float = 0.99) -> np.ndarray:
     """Each MAD variate's variance (p,) over the no-change majority of ``variates`` (N, p).
 
@@ -70,7 +77,7 @@ def _robust_variance(variates: np.ndarray, quantile: float = 0.99) -> np.ndarray
     deviation = np.median(np.abs(variates - np.median(variates, axis=0)), axis=0)
     variance = np.maximum((1.4826 * deviation) ** 2, RIDGE)
     cut = chi2.ppf(quantile, p)
-    factor = chi2.cdf(cut, p) / chi2.cdf(cut, p + 2)
+    factor = _truncation_factor(p, quantile)
     for _ in range(2):
         inliers = np.sum(variates**2 / variance, axis=1) < cut
         if inliers.sum() <= p:
@@ -144,8 +151,7 @@ def fit_regression(x: np.ndarray, y: np.ndarray, rounds: int = 2, seed: int = 0)
         inliers = np.sum(residual**2 / variance, axis=1) < chi2.ppf(0.99, p)
         covariance = np.cov(residual[inliers].T).reshape(p, p) + NOISE_FLOOR * np.eye(p)
         keep = inliers
-    whitening = np.linalg.inv(np.linalg.cholesky(covariance * chi2.cdf(chi2.ppf(0.99, p), p)
-                                                 / chi2.cdf(chi2.ppf(0.99, p), p + 2)))
+    whitening = np.linalg.inv(np.linalg.cholesky(covariance * _truncation_factor(p, 0.99)))
     return Regression(_Scaled(model, scale), whitening)
 
 
