@@ -55,6 +55,7 @@ from aeromap.errors import InputError
 from aeromap.files import atomic_path
 from aeromap.geodesy import geometry_to_lonlat
 from aeromap.irmad import Mad, Regression, fit_mad, fit_regression
+from aeromap.shadows import cast_shadows, find_sun, shadow_reach_m
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +90,11 @@ RELIT_FACTOR = 1.08
 SHADOW_DARK = 0.75
 #: relit pixels told by their colour alone: least change of light (a shadow halves the light or more)
 SHADOW_FACTOR = 1.6
+#: relit pixels told by the DSMs: how far (px; a metre on two maps' 25 cm grid) a cast shadow's
+#: edge may lie from where the DSM puts it (its penumbra, the DSM's smoothed edges)
+SHADOW_NEAR = 4
+#: two DSMs agree on a surface within this (m): a tree or roof come or gone is not a shadow
+SURFACE_SAME_M = 1.5
 
 
 class Method(str, enum.Enum):
@@ -164,9 +170,12 @@ class Stack:
     shifts_px: list[tuple[float, float]] = field(default_factory=list)
     rotations_deg: list[float] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)    # GDAL handles are not thread-safe
+    #: per epoch, its map's DSM on the grid (bilinear), or None (a plain raster, a map without one)
+    surfaces: list[WarpedVRT | None] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.base_transforms = [r.transform for r in self.readers]     # the grid each reader was opened on
+        self.surfaces = self.surfaces or [None] * len(self.readers)
 
     @property
     def pixel_area_m2(self) -> float:
@@ -193,6 +202,26 @@ class Stack:
         return rgb, valid
 
 
+    def heights(self, i: int, window: Window) -> np.ndarray:
+        """Epoch ``i``'s DSM over ``window`` (which may reach beyond the grid): (rows, cols)
+        float32 m; holes and the outside at the lowest height read."""
+        rows, cols = int(window.height), int(window.width)
+        r0, c0 = max(int(window.row_off), 0), max(int(window.col_off), 0)
+        r1 = min(int(window.row_off) + rows, self.shape[0])
+        c1 = min(int(window.col_off) + cols, self.shape[1])
+        out = np.ma.masked_all((rows, cols), np.float32)
+        if r1 > r0 and c1 > c0:
+            with self.lock:
+                data = self.surfaces[i].read(1, window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
+            out[r0 - int(window.row_off):r1 - int(window.row_off), c0 - int(window.col_off):c1 - int(window.col_off)] = data
+        return np.asarray(out.filled(float(out.min()) if out.count() else 0.0), np.float32)
+
+    def close(self) -> None:
+        for vrt in (*self.readers, *(s for s in self.surfaces if s is not None)):
+            vrt.src_dataset.close()
+            vrt.close()
+
+
 def _three_bands(data: np.ma.MaskedArray) -> np.ma.MaskedArray:
     """The first three bands of a (bands, rows, cols) read, a single band repeated thrice."""
     return data[:3] if data.shape[0] >= 3 else np.repeat(data[:1], 3, axis=0)
@@ -206,6 +235,12 @@ def raster_of(path: Path) -> Path:
     if not ortho.is_file():
         raise InputError(f"{path}: a folder without orthophoto.tif (give an image, or an aeromap map output folder)")
     return ortho
+
+
+def surface_of(raster: Path) -> Path | None:
+    """The DSM beside an ``aeromap map`` orthophoto (true mode writes one), or None."""
+    dsm = raster.parent / "dsm.tif"
+    return dsm if raster.name == "orthophoto.tif" and dsm.is_file() else None
 
 
 def open_stack(paths: list[Path], finest: float = 0.0) -> Stack:
@@ -255,7 +290,10 @@ def _georeferenced_stack(paths, sources, finest: float) -> Stack:
     transform = Affine(res, 0, w, 0, -res, n)
     readers = [WarpedVRT(src, crs=crs, transform=transform, width=cols, height=rows,
                          resampling=resampling) for src in sources]
-    return Stack(readers, transform, crs, (rows, cols))
+    surfaces = [surface_of(p) for p in paths]
+    surfaces = [WarpedVRT(rasterio.open(d), crs=crs, transform=transform, width=cols, height=rows,
+                          resampling=Resampling.bilinear) if d else None for d in surfaces]
+    return Stack(readers, transform, crs, (rows, cols), surfaces=surfaces)
 
 
 def coregister(stack: Stack, size: int = 1024) -> None:
@@ -307,11 +345,16 @@ def _similarity(ref: np.ndarray, img: np.ndarray, least: int = 12) -> Affine:
 
 def _reopen(stack: Stack, i: int, moved: Affine) -> None:
     """Re-open epoch ``i`` so that grid pixel (col, row) shows what was at ``moved`` · (col, row)."""
-    old = stack.readers[i]
-    stack.readers[i] = WarpedVRT(old.src_dataset, src_crs=old.src_crs, src_transform=old.src_transform,
-                                 crs=old.crs, transform=stack.base_transforms[i] * moved,
-                                 width=stack.shape[1], height=stack.shape[0], resampling=old.resampling)
-    old.close()
+    def moved_vrt(old: WarpedVRT) -> WarpedVRT:
+        new = WarpedVRT(old.src_dataset, src_crs=old.src_crs, src_transform=old.src_transform, crs=old.crs,
+                        transform=stack.base_transforms[i] * moved, width=stack.shape[1], height=stack.shape[0],
+                        resampling=old.resampling)
+        old.close()
+        return new
+
+    stack.readers[i] = moved_vrt(stack.readers[i])
+    if stack.surfaces[i] is not None:
+        stack.surfaces[i] = moved_vrt(stack.surfaces[i])
 
 
 def _grey(stack: Stack, i: int, window: Window | None, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -467,33 +510,52 @@ def log_chi_square(model: Mad | Regression, x: np.ndarray, y: np.ndarray) -> np.
     return np.log(z + 1e-3 * model.bands).reshape(x.shape[:2])
 
 
+@dataclass
+class CastShadows:
+    """What two epochs' DSMs say of a window: where each casts a shadow under its own sun, and
+    where the surface itself stayed (heights within SURFACE_SAME_M), all (rows, cols) bool."""
+
+    before: np.ndarray
+    after: np.ndarray
+    steady: np.ndarray
+
+
 def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float, float] | None = None,
-          window: int = 9) -> np.ndarray:
+          shade: CastShadows | None = None, window: int = 9) -> np.ndarray:
     """Pixels (rows, cols) bool where the later RGB window ``b`` shows the ground of ``a``
-    under other light, a shadow come or gone. After the global per-band ``gains`` (3,), the
-    bands' log ratios move together by more than RELIT_FACTOR (each within SHADOW_TINT of their
-    mean), the darker of the two is dark — below SHADOW_DARK × its epoch's median grey level
-    (``medians``; default: each window's own) — and either the change has the strength and
-    colour of a shadow — more than
-    SHADOW_FACTOR, and as the shaded side is lit by the open sky alone, its red falls further
-    than its blue, by SKYLIGHT in log ratio — or the
-    local texture still correlates (normalised cross-correlation over ``window``² of the grey
-    levels above RELIT_NCC). New paint or a new roof changes the colour or the texture in
+    under other light, a shadow come or gone.
+
+    Always, after the global per-band ``gains`` (3,), the bands' log ratios move together, by
+    more than RELIT_FACTOR (each within SHADOW_TINT of their mean). Then either the DSMs say so —
+    where the surface stayed (``shade.steady``), the darker side lies within SHADOW_NEAR px of
+    its epoch's cast shadows and the brighter side outside its own — or, without
+    them or elsewhere, the colours do: the darker of the two is dark — below SHADOW_DARK × its
+    epoch's median grey level (``medians``; default: each window's own) — and either the change
+    has the strength and colour of a shadow — more than SHADOW_FACTOR, and as the shaded side is
+    lit by the open sky alone, its red falls further than its blue, by SKYLIGHT in log ratio —
+    or the local texture still correlates (normalised cross-correlation over ``window``² of the
+    grey levels above RELIT_NCC). New paint or a new roof changes the colour or the texture in
     another way."""
     x, y = (cv2.GaussianBlur(v.astype(np.float32), (0, 0), 1.0) + DARK_OFFSET for v in (a, b))
     ratios = np.log(y / x) - np.log(gains)
     level = ratios.mean(axis=2)
     tint = np.max(np.abs(ratios - level[..., None]), axis=2)
+    together = (np.abs(level) > np.log(RELIT_FACTOR)) & (tint < SHADOW_TINT)
     ga, gb = x.mean(axis=2), y.mean(axis=2)
     ma, mb = medians if medians is not None else (float(np.median(ga)), float(np.median(gb)))
     shaded = np.where(level < 0, gb / mb, ga / ma)
-    lit = (np.abs(level) > np.log(RELIT_FACTOR)) & (tint < SHADOW_TINT) & (shaded < SHADOW_DARK)
     skylight = (np.sign(level) * (ratios[..., 0] - ratios[..., 2]) > SKYLIGHT) & (np.abs(level) > np.log(SHADOW_FACTOR))
     box = lambda v: cv2.boxFilter(v, -1, (window, window))        # noqa: E731
     mean_a, mean_b = box(ga), box(gb)
     cov = box(ga * gb) - mean_a * mean_b
     ncc = cov / np.sqrt(np.maximum(box(ga * ga) - mean_a**2, 1e-3) * np.maximum(box(gb * gb) - mean_b**2, 1e-3))
-    return lit & (skylight | (ncc > RELIT_NCC))
+    coloured = (shaded < SHADOW_DARK) & (skylight | (ncc > RELIT_NCC))
+    if shade is None:
+        return together & coloured
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SHADOW_NEAR + 1, 2 * SHADOW_NEAR + 1))
+    near_a, near_b = (cv2.dilate(s.astype(np.uint8), disc) > 0 for s in (shade.before, shade.after))
+    cast = np.where(level < 0, near_b & ~shade.before, near_a & ~shade.after) & shade.steady
+    return together & (cast | coloured)
 
 
 @dataclass
@@ -564,28 +626,70 @@ def _padded(window: Window) -> Window:
                   window.height + 2 * MARGIN)
 
 
+def epoch_pairs(epochs: int) -> list[tuple[int, int]]:
+    """The pairs of epochs compared: each later one against the first, then each later one
+    against the next (a change that lasted does not change again)."""
+    return [(0, i) for i in range(1, epochs)] + [(i, i + 1) for i in range(1, epochs - 1)]
+
+
 class Detector:
-    """Change maps of each later epoch against the first, window by window."""
+    """Change maps of pairs of epochs (:func:`epoch_pairs`), window by window; models, gains and
+    classifiers are per pair."""
 
     def __init__(self, stack: Stack, config: ChangeConfig):
         self.stack, self.config = stack, config
+        self.pairs = epoch_pairs(len(stack.readers))
         samples = _sample_windows(stack.shape, config.sample_windows, config.sample_size)
-        first = [stack.read(0, _padded(w)) for w in samples]
-        self.classifiers: list = [None]
-        self.models, self.gains, self.medians, self.luts = [None], [None], [None], [None]
-        if config.method.statistical:
-            self.grey = all(_is_grey(x) for x, _ in first)
-        for i in range(1, len(stack.readers)):
-            pairs = [(*a, *stack.read(i, _padded(w))) for a, w in zip(first, samples)]
+        reads = [[stack.read(e, _padded(w)) for w in samples] for e in range(len(stack.readers))]
+        self.grey = all(_is_grey(x) for epoch in reads for x, _ in epoch)
+        self.models, self.gains, self.medians, self.luts, self.classifiers = [], [], [], [], []
+        for k, (i, j) in enumerate(self.pairs):
+            pairs = [(*a, *b) for a, b in zip(reads[i], reads[j])]
             if config.method.statistical:
-                self.grey = self.grey and all(_is_grey(b) for _, _, b, _ in pairs)
                 self.models.append(self._fit_model(pairs))
                 self.gains.append(_gains(pairs))
                 self.medians.append(_median_greys(pairs))
-                self.classifiers.append(GraphCut.fit(self.models[i], config))
+                self.classifiers.append(GraphCut.fit(self.models[k], config))
             else:
                 self.luts.append(_lut(pairs))
-                self.classifiers.append(Classifier.fit([self._difference(*pair, i)[0] for pair in pairs], config))
+                self.classifiers.append(Classifier.fit([self._difference(*pair, k)[0] for pair in pairs], config))
+        self.suns = self._suns() if config.method.statistical and config.shadows and not self.grey else None
+
+    def _suns(self, cell_m: float = 1.0, size: int = 1024) -> list[tuple[float, float]] | None:
+        """Each epoch's sun, found from its DSM and orthophoto read whole at ≥ ``cell_m`` (at
+        most ``size`` px a side); None unless every epoch has a DSM that casts shadows. Sets
+        ``self.reach``, how far (grid px) a shadow falls from its caster at the lowest sun."""
+        stack = self.stack
+        if stack.crs is None or any(s is None for s in stack.surfaces):
+            return None
+        res = abs(stack.transform.a)
+        factor = max(cell_m / res, max(stack.shape) / size, 1.0)
+        shape = (max(1, round(stack.shape[0] / factor)), max(1, round(stack.shape[1] / factor)))
+        suns, relief = [], 0.0
+        for i, surface in enumerate(stack.surfaces):
+            with stack.lock:
+                dsm = surface.read(1, out_shape=shape, resampling=Resampling.average, masked=True)
+            if not dsm.count():
+                return None
+            dsm = np.asarray(dsm.filled(float(dsm.min())), np.float32)
+            grey = _grey(stack, i, None, shape)
+            sun = find_sun(dsm, grey, grey > 0, res * factor)
+            if sun is None:
+                return None
+            suns.append(sun)
+            relief = max(relief, float(np.ptp(dsm)))
+        self.reach = int(np.ceil(shadow_reach_m(relief, min(el for _, el in suns)) / res))
+        return suns
+
+    def shaded(self, i: int, window: Window) -> tuple[np.ndarray, np.ndarray]:
+        """Epoch ``i``'s DSM over ``window`` and where it casts a shadow under the epoch's sun:
+        (rows, cols) float32 m and (rows, cols) bool."""
+        reach = self.reach
+        around = Window(window.col_off - reach, window.row_off - reach, window.width + 2 * reach,
+                        window.height + 2 * reach)
+        heights = self.stack.heights(i, around)
+        inner = (slice(reach, reach + int(window.height)), slice(reach, reach + int(window.width)))
+        return heights[inner], cast_shadows(heights, abs(self.stack.transform.a), self.suns[i])[inner]
 
     def _features(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's inputs of two RGB windows: (rows, cols, ·) each."""
@@ -606,38 +710,44 @@ class Detector:
         fit = fit_regression if self.config.method is Method.LEARNT else fit_mad
         return fit(x[pick], y[pick])
 
-    def _difference(self, a, va, b, vb, i: int) -> tuple[np.ndarray, np.ndarray]:
+    def _difference(self, a, va, b, vb, k: int, shade: CastShadows | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Pair ``k``'s difference of two RGB windows (rows, cols, 3) with their validity: the
+        log chi-square or the classifier's difference image, and the common validity."""
         valid = va & vb
         b = b.copy()
         b[~valid] = a[~valid]                       # no-data does not look like change
         if self.config.method.statistical:
-            model = self.models[i]
+            model = self.models[k]
             score = log_chi_square(model, *self._features(a, b))
             if self.config.shadows and not self.grey:      # relit: what no change looks like, χ² = p
-                score[relit(a, b, self.gains[i], self.medians[i])] = np.log(model.bands)
+                score[relit(a, b, self.gains[k], self.medians[k], shade)] = np.log(model.bands)
             return score, valid
-        return difference(a, apply_lut(b, self.luts[i]), self.config.method), valid
+        return difference(a, apply_lut(b, self.luts[k]), self.config.method), valid
 
-    def decide(self, diff: np.ndarray, valid: np.ndarray, i: int) -> np.ndarray:
-        """Change mask of a difference window: the graph cut (IR-MAD) or the classifier, then
-        morphology."""
-        return clean(self.classifiers[i].predict(diff) & valid, self.config.radius, self.config.min_area_px)
+    def decide(self, diff: np.ndarray, valid: np.ndarray, k: int) -> np.ndarray:
+        """Change mask of pair ``k``'s difference window: the graph cut (IR-MAD) or the
+        classifier, then morphology."""
+        return clean(self.classifiers[k].predict(diff) & valid, self.config.radius, self.config.min_area_px)
 
     def window_maps(self, window: Window, scale: float) -> tuple[list, list, list, tuple]:
-        """Per later epoch: change mask, validity and difference over ``window`` (cropped), and
-        thumbnails of the first and last epochs at ``scale``."""
+        """Per pair of epochs: change mask, validity and difference over ``window`` (cropped),
+        and thumbnails of the first and last epochs at ``scale``."""
         padded = _padded(window)
         inner = (slice(MARGIN, MARGIN + window.height), slice(MARGIN, MARGIN + window.width))
-        a, va = self.stack.read(0, padded)
+        reads = [self.stack.read(e, padded) for e in range(len(self.stack.readers))]
+        surfaces = [self.shaded(e, padded) for e in range(len(reads))] if self.suns else None
         masks, valids, diffs = [], [], []
-        for i in range(1, len(self.stack.readers)):
-            b, vb = self.stack.read(i, padded)
-            diff, valid = self._difference(a, va, b, vb, i)
-            masks.append(self.decide(diff, valid, i)[inner])
+        for k, (i, j) in enumerate(self.pairs):
+            shade = None
+            if surfaces:
+                (hi, si), (hj, sj) = surfaces[i], surfaces[j]
+                shade = CastShadows(si, sj, np.abs(hj - hi) < SURFACE_SAME_M)
+            diff, valid = self._difference(*reads[i], *reads[j], k, shade)
+            masks.append(self.decide(diff, valid, k)[inner])
             valids.append(valid[inner])
             diffs.append(diff[inner])
         size = (max(1, round(window.width * scale)), max(1, round(window.height * scale)))
-        thumbs = tuple(cv2.resize(x[inner], size, interpolation=cv2.INTER_AREA) for x in (a, b))
+        thumbs = tuple(cv2.resize(x[inner], size, interpolation=cv2.INTER_AREA) for x in (reads[0][0], reads[-1][0]))
         return masks, valids, diffs, thumbs
 
 
@@ -732,14 +842,25 @@ def _ordered(pool: ThreadPoolExecutor, fn, items: list, ahead: int = 2):
         yield result
 
 
+def lasting(masks: list[np.ndarray], later: int) -> np.ndarray:
+    """What changed from the first epoch to every one of the ``later`` epochs and not between
+    them: ``masks`` (rows, cols) bool of :func:`epoch_pairs`'s pairs, in its order."""
+    final = np.logical_and.reduce(masks[:later])
+    for again in masks[later:]:
+        final &= ~again
+    return final
+
+
 def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = ChangeConfig(),
                progress=None) -> dict:
     """Detect changes between ``paths`` (first = reference) and write OUT/change.tif,
     changes.geojson, overlays and report.json. Returns the report.
 
     With three or more epochs each later one is compared with the first, written as
-    ``change_<i>.tif``, and ``change.tif`` is their AND: a change must persist in every later
-    epoch, so a shadow or a car seen once drops out.
+    ``change_<i>.tif``, and each with the next; ``change.tif`` is what :func:`lasting` keeps: a
+    change must persist in every later epoch and not change again between them, so a shadow or
+    a car seen once drops out, and so does what looks different every time (a pitched roof's
+    faces under each sun, a field's texture), even when the first epoch is the odd one.
     """
     paths = [raster_of(Path(p)) for p in paths]
     out = Path(out)
@@ -765,14 +886,14 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
                 for canvas, thumb in zip(overlays, thumbs):
                     part = canvas[r:r + thumb.shape[0], c:c + thumb.shape[1]]
                     part[:] = thumb[: part.shape[0], : part.shape[1]]
-                final, valid = np.logical_and.reduce(masks), np.logical_and.reduce(valids)
+                final, valid = lasting(masks, epochs), np.logical_and.reduce(valids)
                 _write_mask(writers[0], window, final, valid)
                 for w, m, v in zip(writers[1:], masks, valids):
                     _write_mask(w, window, m, v)
                 changed += int(final.sum())
                 valid_px += int(valid.sum())
                 transform = stack.transform * Affine.translation(window.col_off, window.row_off)
-                parts += _window_polygons(final, np.mean(diffs, axis=0), transform)
+                parts += _window_polygons(final, np.mean(diffs[:epochs], axis=0), transform)
                 if progress:
                     progress(n + 1, len(windows))
     finally:
@@ -795,8 +916,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     }
     with atomic_path(out / "report.json") as tmp:
         tmp.write_text(json.dumps(report, indent=1))
-    for reader in stack.readers:
-        reader.close()
+    stack.close()
     return report
 
 

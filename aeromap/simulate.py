@@ -34,6 +34,7 @@ from aeromap.camera import Camera, Pose, save_cameras
 from aeromap.errors import InputError
 from aeromap.geodesy import crs_name, grid_convergence, lla_to_world, utm_crs, world_to_lla, ypr_to_R_wc
 from aeromap.rasters import Grid, write_heights, write_mask, write_rgb
+from aeromap.shadows import shadow_heights
 
 log = logging.getLogger(__name__)
 
@@ -491,27 +492,6 @@ def _paint_crown(img: np.ndarray, grid: Grid, tree: Tree, seed: int) -> None:
 SHADOW_TINT = np.array([0.45, 0.5, 0.6], np.float32)
 #: Height (m) over which a shadow's edge fades: a few cm on the ground.
 SHADOW_SOFTNESS = 0.04
-
-
-def shadow_heights(dsm: np.ndarray, res: float, sun: tuple[float, float]) -> np.ndarray:
-    """The top of the shadow volume over each DSM cell, (rows, cols) float32 (−inf: none).
-
-    ``sun`` = (azimuth from north clockwise, elevation), degrees. Marching toward the sun one cell
-    (``res`` m) at a time up to the height range / tan(elevation), a cell lies in shadow when the
-    DSM shifted by the step rises above its height + step · tan(elevation): the result is the
-    highest of those shifted heights less the rise, so a cell is shadowed where it exceeds the DSM.
-    """
-    azimuth, elevation = np.radians(sun[0]), np.radians(sun[1])
-    rise = np.tan(elevation)
-    steps = int(np.ceil(float(dsm.max() - dsm.min()) / rise / res)) + 1
-    low = float(dsm.min())
-    top = np.full(dsm.shape, -np.inf, np.float32)
-    for k in range(1, steps + 1):
-        shift = np.float32([[1, 0, k * np.sin(azimuth)], [0, 1, -k * np.cos(azimuth)]])
-        shifted = cv2.warpAffine(dsm, shift, (dsm.shape[1], dsm.shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=low)
-        np.maximum(top, shifted - np.float32(k * res * rise), out=top)
-    return top
 
 
 def _to_texture_grid(raster: np.ndarray, src: Grid, dst: Grid, rows: slice) -> np.ndarray:

@@ -12,7 +12,8 @@ from aeromap.cli import main
 from aeromap.epochs import apply_edits, read_survey, simulate_epoch
 from aeromap.errors import InputError
 from aeromap.geodesy import lla_to_world, utm_crs
-from aeromap.simulate import SurveySpec, box_footprint, crown_footprint, draw_layout, make_scene, shadow_heights, simulate
+from aeromap.shadows import shadow_heights
+from aeromap.simulate import SurveySpec, box_footprint, crown_footprint, draw_layout, make_scene, simulate
 
 SPEC = SurveySpec(seed=5, lines=2, photos_per_line=4, image_width=400, image_height=300, texture_res=0.1,
                   buildings=6, trees=25, vehicles=6, sun=(135.0, 40.0))
