@@ -656,9 +656,10 @@ class Detector:
         self.suns = self._suns() if config.method.statistical and config.shadows and not self.grey else None
 
     def _suns(self, cell_m: float = 1.0, size: int = 1024) -> list[tuple[float, float]] | None:
-        """Each epoch's sun, found from its DSM and orthophoto read whole at ≥ ``cell_m`` (at
-        most ``size`` px a side); None unless every epoch has a DSM that casts shadows. Sets
-        ``self.reach``, how far (grid px) a shadow falls from its caster at the lowest sun."""
+        """Each epoch's sun, found from its DSM (the highest of each cell, as the casters are)
+        and orthophoto read whole at ≥ ``cell_m`` (at most ``size`` px a side); None unless
+        every epoch has a DSM that casts shadows. Sets ``self.reach``, how far (grid px) a
+        shadow falls from its caster at the lowest sun."""
         stack = self.stack
         if stack.crs is None or any(s is None for s in stack.surfaces):
             return None
@@ -667,8 +668,11 @@ class Detector:
         shape = (max(1, round(stack.shape[0] / factor)), max(1, round(stack.shape[1] / factor)))
         suns, relief = [], 0.0
         for i, surface in enumerate(stack.surfaces):
-            with stack.lock:
-                dsm = surface.read(1, out_shape=shape, resampling=Resampling.average, masked=True)
+            with stack.lock, WarpedVRT(surface.src_dataset, crs=surface.crs, resampling=Resampling.max,
+                                       transform=surface.transform * Affine.scale(stack.shape[1] / shape[1],
+                                                                                  stack.shape[0] / shape[0]),
+                                       width=shape[1], height=shape[0]) as coarse:
+                dsm = coarse.read(1, masked=True)
             if not dsm.count():
                 return None
             dsm = np.asarray(dsm.filled(float(dsm.min())), np.float32)
@@ -910,6 +914,7 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
         "shape": list(stack.shape), "pixel_size": res,
         "shifts_px": stack.shifts_px, "shifts_m": [(dx * res, dy * res) for dx, dy in stack.shifts_px],
         "rotations_deg": stack.rotations_deg,
+        "suns": detector.suns,       # per epoch (azimuth, elevation) found from its DSM, or None
         "pixels_valid": valid_px, "pixels_changed": changed,
         "changed_area_m2": changed * stack.pixel_area_m2, "changes": len(polygons),
         "seconds": round(time.perf_counter() - start, 2),

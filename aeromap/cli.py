@@ -437,7 +437,9 @@ def change(images, out: Path, method, significance, smoothness, h, k, min_area, 
     \b
     Writes change.tif (1 change, 0 none, 255 no data), changes.geojson, before.png, after.png
     and report.json; with three or more images each later one is compared with the first
-    (change_N.tif) and change.tif keeps what changed in all of them.
+    (change_N.tif) and with the next, and change.tif keeps what changed in all of the first
+    and not again. Map folders made in true mode bring their DSMs: each date's shadows are
+    cast from its own under the sun found from its map, and a shadow that moved is no change.
     Example:  aeromap change may.tif june.tif july.tif -o site_changes
               aeromap change may/map june/map -o site_changes
     """
@@ -450,8 +452,10 @@ def change(images, out: Path, method, significance, smoothness, h, k, min_area, 
     with StageProgress(not quiet) as bars:
         report = run_change(list(images), out, config, lambda i, n: bars("change", i, n))
     shifts = ", ".join(f"({dx:+.2f}, {dy:+.2f}) px" for dx, dy in report["shifts_px"][1:])
+    suns = "; suns found (azimuth/elevation) " + ", ".join(f"{a:.0f}°/{e:.0f}°" for a, e in report["suns"]) \
+        if report["suns"] else ""
     click.echo(f"{report['changes']} changes, {report['changed_area_m2']:.0f} "
-               f"{'m²' if report['georeferenced'] else 'px'} in {out / 'change.tif'}; residual shift {shifts}")
+               f"{'m²' if report['georeferenced'] else 'px'} in {out / 'change.tif'}; residual shift {shifts}{suns}")
 
 
 @main.command()

@@ -40,12 +40,13 @@ def test_two_maps_of_one_site(site, tmp_path):
     s = change_scores(tmp_path / "change.tif", site / "t1" / "truth" / "changes.tif",
                       (site / "t0" / "truth" / "shadow.tif", site / "t1" / "truth" / "shadow.tif"))
     print(f"two epochs: {json.dumps({k: round(v, 3) for k, v in s.items()})}")
-    # today's figures are F1 0.38 and a shadow share of 0.15 (the aim: 0.8 and 0.05); these
-    # bounds catch a regression
-    assert s["f1"] >= 0.33
-    assert s["shadow_share"] < 0.2
+    assert s["shadow_share"] < 0.05          # the DSMs' cast shadows under the suns found
+    assert s["f1"] >= 0.4                    # today 0.44 (the aim: 0.8)
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["georeferenced"] and report["inputs"][0].endswith("orthophoto.tif")
+    for (azimuth, _), epoch in zip(report["suns"], ("t0", "t1")):
+        truth = json.loads((site / epoch / "truth" / "survey.json").read_text())["spec"]["sun"][0]
+        assert abs((azimuth - truth + 180) % 360 - 180) < 15         # found from each map alone
 
 
 def test_three_epochs_halve_the_false_changes(site, tmp_path):
@@ -55,5 +56,5 @@ def test_three_epochs_halve_the_false_changes(site, tmp_path):
     pair = change_scores(tmp_path / "pair" / "change.tif", truth)
     three = change_scores(tmp_path / "three" / "change.tif", truth)
     print(f"false changes: pair {pair['fp']} cells, AND of three epochs {three['fp']}")
-    assert three["fp"] <= 0.7 * pair["fp"]               # today 0.6 × (the aim: 0.5 ×)
-    assert three["recall"] >= 0.85 * pair["recall"]       # what lasted is still found
+    assert three["fp"] <= 0.5 * pair["fp"]               # today 0.42 ×
+    assert three["recall"] >= 0.85 * pair["recall"]       # what lasted is still found (today 0.94 ×)

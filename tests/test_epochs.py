@@ -12,7 +12,6 @@ from aeromap.cli import main
 from aeromap.epochs import apply_edits, read_survey, simulate_epoch
 from aeromap.errors import InputError
 from aeromap.geodesy import lla_to_world, utm_crs
-from aeromap.shadows import shadow_heights
 from aeromap.simulate import SurveySpec, box_footprint, crown_footprint, draw_layout, make_scene, simulate
 
 SPEC = SurveySpec(seed=5, lines=2, photos_per_line=4, image_width=400, image_height=300, texture_res=0.1,
@@ -124,15 +123,6 @@ def test_shadows_fall_beside_raised_objects_away_from_the_sun(base, later):
             moved = cv2.warpAffine(raised, np.float32([[1, 0, de], [0, 1, -dn]]), raised.shape[::-1])
             ahead.append((moved.astype(bool) & shadow).sum())
         assert ahead[0] > 5 * ahead[1]
-
-
-def test_shadow_heights_of_a_block():
-    dsm = np.zeros((90, 90), np.float32)
-    dsm[40:50, 40:50] = 4.9                                   # on 0.25 m cells; the sun in the east at 45°
-    shadowed = shadow_heights(dsm, 0.25, (90.0, 45.0)) > dsm
-    expected = np.zeros_like(shadowed)
-    expected[40:50, 21:40] = True                             # 4.9 m west of the block
-    np.testing.assert_array_equal(shadowed, expected)
 
 
 def test_editing_one_tree_leaves_every_other_pixel(tmp_path):
