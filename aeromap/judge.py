@@ -162,6 +162,23 @@ def mask_on(path, reference) -> np.ndarray:
         return vrt.read(1) > 0.5
 
 
+def lasting_changes(epochs: list[Path], out: Path) -> Path:
+    """The truth of a change that lasted, for simulated epochs each made of the one before
+    (``aeromap simulate --epoch-of``): what changed into the second epoch and not again in any
+    later one, written to ``out`` (uint8 GeoTIFF on the truth grid) from their
+    ``truth/changes.tif``."""
+    from aeromap.rasters import write_mask
+
+    with rasterio.open(Path(epochs[1]) / "truth" / "changes.tif") as src:
+        lasting = src.read(1) > 0
+        grid = Grid(src.crs, src.transform.c, src.transform.f, src.transform.a, src.shape)
+    for later in epochs[2:]:
+        with rasterio.open(Path(later) / "truth" / "changes.tif") as src:
+            lasting &= src.read(1) == 0
+    write_mask(out, lasting, grid)
+    return out
+
+
 def change_scores(change_tif, truth_tif, shadow_tifs: tuple = ()) -> dict:
     """A change map (``aeromap change``'s change.tif) against the simulator's truth/changes.tif:
     precision, recall, F1 over the valid cells; with the two epochs' truth/shadow.tif also the

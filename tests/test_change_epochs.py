@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from aeromap.cli import main
 from aeromap.epochs import simulate_epoch
-from aeromap.judge import change_scores
+from aeromap.judge import change_scores, lasting_changes
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.simulate import SurveySpec, simulate
 
@@ -50,11 +50,11 @@ def test_two_maps_of_one_site(site, tmp_path):
 
 
 def test_three_epochs_halve_the_false_changes(site, tmp_path):
-    truth = site / "t1" / "truth" / "changes.tif"         # what changed t0 → t1 and stayed so in t2
     _change(site / "t0" / "map", site / "t1" / "map", "-o", tmp_path / "pair")
     _change(site / "t0" / "map", site / "t1" / "map", site / "t2" / "map", "-o", tmp_path / "three")
-    pair = change_scores(tmp_path / "pair" / "change.tif", truth)
-    three = change_scores(tmp_path / "three" / "change.tif", truth)
-    print(f"false changes: pair {pair['fp']} cells, AND of three epochs {three['fp']}")
-    assert three["fp"] <= 0.5 * pair["fp"]               # today 0.42 ×
-    assert three["recall"] >= 0.85 * pair["recall"]       # what lasted is still found (today 0.94 ×)
+    pair = change_scores(tmp_path / "pair" / "change.tif", site / "t1" / "truth" / "changes.tif")
+    lasting = lasting_changes([site / e for e in ("t0", "t1", "t2")], tmp_path / "lasting.tif")
+    three = change_scores(tmp_path / "three" / "change.tif", lasting)   # t1's cars left again: not lasting
+    print(f"false changes: pair {pair['fp']} cells, three epochs {three['fp']}; F1 {pair['f1']:.3f}, {three['f1']:.3f}")
+    assert three["fp"] <= 0.5 * pair["fp"]               # today 0.43 ×
+    assert three["recall"] >= 0.95 * pair["recall"]       # what lasted is still found (today 0.78 against 0.76)
