@@ -661,7 +661,7 @@ class Detector:
         every epoch has a DSM that casts shadows. Sets ``self.reach``, how far (grid px) a
         shadow falls from its caster at the lowest sun."""
         stack = self.stack
-        if stack.crs is None or any(s is None for s in stack.surfaces):
+        if stack.crs is None or not stack.crs.is_projected or any(s is None for s in stack.surfaces):
             return None
         res = abs(stack.transform.a)
         factor = max(cell_m / res, max(stack.shape) / size, 1.0)
@@ -688,12 +688,12 @@ class Detector:
     def shaded(self, i: int, window: Window) -> tuple[np.ndarray, np.ndarray]:
         """Epoch ``i``'s DSM over ``window`` and where it casts a shadow under the epoch's sun:
         (rows, cols) float32 m and (rows, cols) bool."""
-        reach = self.reach
+        reach, res = self.reach, abs(self.stack.transform.a)
         around = Window(window.col_off - reach, window.row_off - reach, window.width + 2 * reach,
                         window.height + 2 * reach)
         heights = self.stack.heights(i, around)
         inner = (slice(reach, reach + int(window.height)), slice(reach, reach + int(window.width)))
-        return heights[inner], cast_shadows(heights, abs(self.stack.transform.a), self.suns[i])[inner]
+        return heights[inner], cast_shadows(heights, res, self.suns[i], reach * res)[inner]
 
     def _features(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's inputs of two RGB windows: (rows, cols, ·) each."""

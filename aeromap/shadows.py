@@ -17,22 +17,25 @@ import numpy as np
 CLEARANCE_M = 0.3
 #: Darkness is measured against the median grey level of the surroundings within this radius (m).
 SURROUNDINGS_M = 8.0
+#: Shadows are followed this far from their casters (m).
+MAX_REACH_M = 60.0
 #: The sun search: azimuths every AZIMUTH_STEP degrees, these elevations, then a finer look around the best.
 AZIMUTH_STEP = 10.0
 ELEVATIONS = (15.0, 25.0, 35.0, 45.0, 55.0, 65.0)
 
 
-def shadow_heights(dsm: np.ndarray, res: float, sun: tuple[float, float]) -> np.ndarray:
+def shadow_heights(dsm: np.ndarray, res: float, sun: tuple[float, float], reach_m: float = np.inf) -> np.ndarray:
     """The top of the shadow volume over each DSM cell, (rows, cols) float32 (−inf: none).
 
     ``dsm`` (rows, cols) float32 heights on a north-up grid of ``res`` m. Marching toward the sun
-    one cell at a time up to the height range / tan(elevation), a cell lies in shadow when the
-    DSM shifted by the step rises above its height + step · tan(elevation): the result is the
-    highest of those shifted heights less the rise, so a cell is shadowed where it exceeds the DSM.
+    one cell at a time up to the height range / tan(elevation), or ``reach_m``, a cell lies in
+    shadow when the DSM shifted by the step rises above its height + step · tan(elevation): the
+    result is the highest of those shifted heights less the rise, so a cell is shadowed where it
+    exceeds the DSM.
     """
     azimuth, elevation = np.radians(sun[0]), np.radians(sun[1])
     rise = np.tan(elevation)
-    steps = int(np.ceil(float(dsm.max() - dsm.min()) / rise / res)) + 1
+    steps = int(np.ceil(min(float(dsm.max() - dsm.min()) / rise, reach_m) / res)) + 1
     low = float(dsm.min())
     top = np.full(dsm.shape, -np.inf, np.float32)
     for k in range(1, steps + 1):
@@ -43,14 +46,16 @@ def shadow_heights(dsm: np.ndarray, res: float, sun: tuple[float, float]) -> np.
     return top
 
 
-def cast_shadows(dsm: np.ndarray, res: float, sun: tuple[float, float]) -> np.ndarray:
-    """Cells (rows, cols) bool of ``dsm`` (float32, ``res`` m cells) in the shadow of others."""
-    return shadow_heights(dsm, res, sun) > dsm + CLEARANCE_M
+def cast_shadows(dsm: np.ndarray, res: float, sun: tuple[float, float], reach_m: float = np.inf) -> np.ndarray:
+    """Cells (rows, cols) bool of ``dsm`` (float32, ``res`` m cells) in the shadow of others
+    (at most ``reach_m`` away)."""
+    return shadow_heights(dsm, res, sun, reach_m) > dsm + CLEARANCE_M
 
 
 def shadow_reach_m(relief_m: float, elevation_deg: float) -> float:
-    """How far (m) a shadow reaches from a caster ``relief_m`` above the ground."""
-    return relief_m / np.tan(np.radians(elevation_deg))
+    """How far (m) a shadow reaches from a caster ``relief_m`` above the ground, at most
+    MAX_REACH_M (the shadows of hills are not what two dates' maps are compared for)."""
+    return min(relief_m / np.tan(np.radians(elevation_deg)), MAX_REACH_M)
 
 
 def darkness(grey: np.ndarray, valid: np.ndarray, res: float) -> np.ndarray:

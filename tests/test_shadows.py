@@ -7,7 +7,7 @@ from scipy import ndimage
 
 from aeromap.change import ChangeConfig, run_change
 from aeromap.rasters import Grid, write_heights, write_rgb
-from aeromap.shadows import cast_shadows, find_sun, shadow_heights
+from aeromap.shadows import MAX_REACH_M, cast_shadows, find_sun, shadow_heights, shadow_reach_m
 
 RES = 0.25
 
@@ -19,6 +19,16 @@ def test_shadow_heights_of_a_block():
     expected = np.zeros_like(shadowed)
     expected[40:50, 21:40] = True                             # 4.9 m west of the block
     np.testing.assert_array_equal(shadowed, expected)
+
+
+def test_shadows_are_followed_no_further_than_asked():
+    dsm = np.zeros((40, 400), np.float32)
+    dsm[18:22, 390:394] = 50.0                                # a mast; the sun in the east at 30°
+    full = cast_shadows(dsm, RES, (90.0, 30.0))
+    near = cast_shadows(dsm, RES, (90.0, 30.0), reach_m=20.0)
+    assert full[20, :390].sum() == 344                        # 86.6 m of shadow less the clearance's 0.5 m
+    assert near[20, :390].sum() == 80 and near[20, 310:390].all()
+    assert shadow_reach_m(300.0, 15.0) == MAX_REACH_M         # hills do not widen the windows read
 
 
 def site(seed: int, size: int = 480) -> tuple[np.ndarray, np.ndarray]:
