@@ -290,10 +290,21 @@ def _georeferenced_stack(paths, sources, finest: float) -> Stack:
     transform = Affine(res, 0, w, 0, -res, n)
     readers = [WarpedVRT(src, crs=crs, transform=transform, width=cols, height=rows,
                          resampling=resampling) for src in sources]
-    surfaces = [surface_of(p) for p in paths]
-    surfaces = [WarpedVRT(rasterio.open(d), crs=crs, transform=transform, width=cols, height=rows,
-                          resampling=Resampling.bilinear) if d else None for d in surfaces]
+    surfaces = [_open_surface(surface_of(p), crs, transform, (rows, cols)) for p in paths]
     return Stack(readers, transform, crs, (rows, cols), surfaces=surfaces)
+
+
+def _open_surface(path: Path | None, crs, transform: Affine, shape: tuple[int, int]) -> WarpedVRT | None:
+    """A map's DSM on the grid, or None (with a warning naming it if it cannot be read: the
+    shadows are then told by their colour alone)."""
+    if path is None:
+        return None
+    try:
+        return WarpedVRT(rasterio.open(path), crs=crs, transform=transform, width=shape[1], height=shape[0],
+                         resampling=Resampling.bilinear)
+    except rasterio.errors.RasterioError as exc:
+        log.warning("%s: cannot read the DSM (%s); shadows are told by their colour alone", path, exc)
+        return None
 
 
 def coregister(stack: Stack, size: int = 1024) -> None:

@@ -96,3 +96,13 @@ def test_two_suns_are_no_change_where_the_maps_have_dsms(tmp_path, with_dsm):
         assert flagged < 0.05
     else:
         assert flagged > 0.3
+
+
+def test_an_unreadable_dsm_is_named_and_the_colours_decide(tmp_path, caplog):
+    dsm, albedo = site(5)
+    maps = [_map(tmp_path / f"t{k}", dsm, lit(dsm, albedo, sun, 0.5, seed=k), True)
+            for k, sun in enumerate([(135.0, 40.0), (240.0, 35.0)])]
+    (maps[1] / "dsm.tif").write_bytes(b"not a GeoTIFF")
+    report = run_change(maps, tmp_path / "out", ChangeConfig(coregister=False))
+    assert report["suns"] is None
+    assert "t1/dsm.tif: cannot read the DSM" in caplog.text
