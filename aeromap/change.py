@@ -93,7 +93,8 @@ SHADOW_FACTOR = 1.6
 #: relit pixels told by the DSMs: how far (px; a metre on two maps' 25 cm grid) a cast shadow's
 #: edge may lie from where the DSM puts it (its penumbra, the DSM's smoothed edges)
 SHADOW_NEAR = 4
-#: two DSMs agree on a surface within this (m): a tree or roof come or gone is not a shadow
+#: two DSMs agree on a surface within this (m), their medians aligned: a tree or roof come or
+#: gone is not a shadow
 SURFACE_SAME_M = 1.5
 
 
@@ -200,7 +201,6 @@ class Stack:
         rgb[inner] = np.moveaxis(bands.filled(0), 0, 2)
         valid[inner] = ~np.ma.getmaskarray(bands).any(axis=0)
         return rgb, valid
-
 
     def heights(self, i: int, window: Window) -> np.ndarray:
         """Epoch ``i``'s DSM over ``window`` (which may reach beyond the grid): (rows, cols)
@@ -670,14 +670,15 @@ class Detector:
         """Each epoch's sun, found from its DSM (the highest of each cell, as the casters are)
         and orthophoto read whole at ≥ ``cell_m`` (at most ``size`` px a side); None unless
         every epoch has a DSM that casts shadows. Sets ``self.reach``, how far (grid px) a
-        shadow falls from its caster at the lowest sun."""
+        shadow falls from its caster at the lowest sun, and ``self.levels``, each DSM's median
+        height (two flights' GPS heights differ by metres)."""
         stack = self.stack
         if stack.crs is None or not stack.crs.is_projected or any(s is None for s in stack.surfaces):
             return None
         res = abs(stack.transform.a)
         factor = max(cell_m / res, max(stack.shape) / size, 1.0)
         shape = (max(1, round(stack.shape[0] / factor)), max(1, round(stack.shape[1] / factor)))
-        suns, relief = [], 0.0
+        suns, relief, self.levels = [], 0.0, []
         for i, surface in enumerate(stack.surfaces):
             with stack.lock, WarpedVRT(surface.src_dataset, crs=surface.crs, resampling=Resampling.max,
                                        transform=surface.transform * Affine.scale(stack.shape[1] / shape[1],
@@ -693,6 +694,7 @@ class Detector:
                 return None
             suns.append(sun)
             relief = max(relief, float(np.ptp(dsm)))
+            self.levels.append(float(np.median(dsm)))
         self.reach = int(np.ceil(shadow_reach_m(relief, min(el for _, el in suns)) / res))
         return suns
 
@@ -756,7 +758,8 @@ class Detector:
             shade = None
             if surfaces:
                 (hi, si), (hj, sj) = surfaces[i], surfaces[j]
-                shade = CastShadows(si, sj, np.abs(hj - hi) < SURFACE_SAME_M)
+                rise = self.levels[j] - self.levels[i]
+                shade = CastShadows(si, sj, np.abs(hj - hi - rise) < SURFACE_SAME_M)
             diff, valid = self._difference(*reads[i], *reads[j], k, shade)
             masks.append(self.decide(diff, valid, k)[inner])
             valids.append(valid[inner])
