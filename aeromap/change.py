@@ -90,12 +90,15 @@ RELIT_FACTOR = 1.08
 SHADOW_DARK = 0.75
 #: relit pixels told by their colour alone: least change of light (a shadow halves the light or more)
 SHADOW_FACTOR = 1.6
-#: relit pixels told by the DSMs: how far (px; a metre on two maps' 25 cm grid) a cast shadow's
-#: edge may lie from where the DSM puts it (its penumbra, the DSM's smoothed edges)
-SHADOW_NEAR = 4
+#: relit pixels told by the DSMs: how far (m) a cast shadow's edge may lie from where the DSM
+#: puts it (its penumbra, the DSM's smoothed edges)
+SHADOW_NEAR_M = 1.0
 #: two DSMs agree on a surface within this (m), their medians aligned: a tree or roof come or
 #: gone is not a shadow
 SURFACE_SAME_M = 1.5
+#: … and a surface that moved is wider than this (m, a DSM cell): narrower strips are two DSMs
+#: placing one edge a cell apart
+EDGE_JITTER_M = 0.5
 
 
 class Method(str, enum.Enum):
@@ -523,12 +526,32 @@ def log_chi_square(model: Mad | Regression, x: np.ndarray, y: np.ndarray) -> np.
 
 @dataclass
 class CastShadows:
-    """What two epochs' DSMs say of a window: where each casts a shadow under its own sun, and
-    where the surface itself stayed (heights within SURFACE_SAME_M), all (rows, cols) bool."""
+    """What two epochs' DSMs say of a window, all (rows, cols) bool: where each casts a shadow
+    under its own sun, where each may (within SHADOW_NEAR_M of those), and where the surface
+    itself stayed (heights within SURFACE_SAME_M)."""
 
     before: np.ndarray
     after: np.ndarray
+    near_before: np.ndarray
+    near_after: np.ndarray
     steady: np.ndarray
+
+    @classmethod
+    def of(cls, first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray], rise: float,
+           res: float) -> CastShadows:
+        """From each epoch's (heights, cast shadows) on a grid of ``res`` m; the second DSM's
+        median lies ``rise`` m above the first's."""
+        (ha, sa), (hb, sb) = first, second
+        moved = (np.abs(hb - ha - rise) >= SURFACE_SAME_M).astype(np.uint8)
+        moved = cv2.morphologyEx(moved, cv2.MORPH_OPEN, _disc(EDGE_JITTER_M / res))
+        near = _disc(SHADOW_NEAR_M / res)
+        return cls(sa, sb, cv2.dilate(sa.astype(np.uint8), near) > 0, cv2.dilate(sb.astype(np.uint8), near) > 0,
+                   moved == 0)
+
+
+def _disc(radius_px: float) -> np.ndarray:
+    r = max(1, round(radius_px))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
 def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float, float] | None = None,
@@ -538,8 +561,8 @@ def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float,
 
     Always, after the global per-band ``gains`` (3,), the bands' log ratios move together, by
     more than RELIT_FACTOR (each within SHADOW_TINT of their mean). Then either the DSMs say so —
-    where the surface stayed (``shade.steady``), the darker side lies within SHADOW_NEAR px of
-    its epoch's cast shadows and the brighter side outside its own — or, without
+    where the surface stayed (``shade.steady``), the darker side lies near its epoch's cast
+    shadows and the brighter side outside its own — or, without
     them or elsewhere, the colours do: the darker of the two is dark — below SHADOW_DARK × its
     epoch's median grey level (``medians``; default: each window's own) — and either the change
     has the strength and colour of a shadow — more than SHADOW_FACTOR, and as the shaded side is
@@ -563,9 +586,7 @@ def relit(a: np.ndarray, b: np.ndarray, gains: np.ndarray, medians: tuple[float,
     coloured = (shaded < SHADOW_DARK) & (skylight | (ncc > RELIT_NCC))
     if shade is None:
         return together & coloured
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SHADOW_NEAR + 1, 2 * SHADOW_NEAR + 1))
-    near_a, near_b = (cv2.dilate(s.astype(np.uint8), disc) > 0 for s in (shade.before, shade.after))
-    cast = np.where(level < 0, near_b & ~shade.before, near_a & ~shade.after) & shade.steady
+    cast = np.where(level < 0, shade.near_after & ~shade.before, shade.near_before & ~shade.after) & shade.steady
     return together & (cast | coloured)
 
 
@@ -757,9 +778,8 @@ class Detector:
         for k, (i, j) in enumerate(self.pairs):
             shade = None
             if surfaces:
-                (hi, si), (hj, sj) = surfaces[i], surfaces[j]
-                rise = self.levels[j] - self.levels[i]
-                shade = CastShadows(si, sj, np.abs(hj - hi - rise) < SURFACE_SAME_M)
+                shade = CastShadows.of(surfaces[i], surfaces[j], self.levels[j] - self.levels[i],
+                                       abs(self.stack.transform.a))
             diff, valid = self._difference(*reads[i], *reads[j], k, shade)
             masks.append(self.decide(diff, valid, k)[inner])
             valids.append(valid[inner])
