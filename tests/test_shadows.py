@@ -1,13 +1,19 @@
 """Shadows cast by a DSM, the sun found from where a map is dark, and two maps of one site lit
 by two suns: no change."""
 
+from datetime import datetime, timedelta
+
 import numpy as np
 import pytest
 from scipy import ndimage
 
 from aeromap.change import ChangeConfig, run_change
+from aeromap.dsm import DsmConfig
+from aeromap.photos import scan
+from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.rasters import Grid, write_heights, write_rgb
 from aeromap.shadows import MAX_REACH_M, cast_shadows, find_sun, shadow_heights, shadow_reach_m
+from tests.conftest import shared
 
 RES = 0.25
 
@@ -106,3 +112,42 @@ def test_an_unreadable_dsm_is_named_and_the_colours_decide(tmp_path, caplog):
     report = run_change(maps, tmp_path / "out", ChangeConfig(coregister=False))
     assert report["suns"] is None
     assert "t1/dsm.tif: cannot read the DSM" in caplog.text
+
+
+def sun_at(utc: datetime, lat: float, lon: float) -> tuple[float, float]:
+    """The sun's (azimuth from north clockwise, elevation), degrees, at ``utc`` seen from
+    ``lat``, ``lon``: NOAA's low-precision formulas (a few tenths of a degree), the reference."""
+    day = utc.timetuple().tm_yday
+    gamma = 2 * np.pi / 365 * (day - 1 + (utc.hour - 12) / 24)
+    eqtime = 229.18 * (0.000075 + 0.001868 * np.cos(gamma) - 0.032077 * np.sin(gamma)
+                       - 0.014615 * np.cos(2 * gamma) - 0.040849 * np.sin(2 * gamma))
+    decl = (0.006918 - 0.399912 * np.cos(gamma) + 0.070257 * np.sin(gamma) - 0.006758 * np.cos(2 * gamma)
+            + 0.000907 * np.sin(2 * gamma) - 0.002697 * np.cos(3 * gamma) + 0.00148 * np.sin(3 * gamma))
+    minutes = utc.hour * 60 + utc.minute + utc.second / 60 + eqtime + 4 * lon
+    hour_angle, phi = np.radians(minutes / 4 - 180), np.radians(lat)
+    elevation = np.arcsin(np.sin(phi) * np.sin(decl) + np.cos(phi) * np.cos(decl) * np.cos(hour_angle))
+    azimuth = np.arctan2(np.sin(hour_angle), np.cos(hour_angle) * np.sin(phi) - np.tan(decl) * np.cos(phi))
+    return float((np.degrees(azimuth) + 180) % 360), float(np.degrees(elevation))
+
+
+def test_the_reference_sun():
+    azimuth, elevation = sun_at(datetime(2024, 6, 20, 12, 0), 0.0, 0.0)   # the June solstice at noon on the equator
+    assert elevation == pytest.approx(66.6, abs=0.5) and azimuth == pytest.approx(0.0, abs=3.0)
+
+
+@pytest.mark.needs_shared_data
+@pytest.mark.slow
+def test_the_sun_of_a_real_map(tmp_path):
+    """Brighton Beach (Duluth, MN) mapped in true mode: the sun found from the map agrees with
+    the sun at the photos' time (EXIF local time, CDT = UTC − 5) within 15° of azimuth and 10°
+    of elevation."""
+    images = shared("brighton_beach_dji", "images")
+    run_map(images, tmp_path / "map", MapConfig(mode=Mode.TRUE, resolution=0.1, matching=DsmConfig(res=0.25)))
+    report = run_change([tmp_path / "map", tmp_path / "map"], tmp_path / "self")
+    photo = scan(images).photos[0]
+    azimuth, elevation = sun_at(photo.time + timedelta(hours=5), photo.lat, photo.lon)
+    found = report["suns"][0]
+    print(f"sun found {found}, at the photos' time {azimuth:.1f}°/{elevation:.1f}°")
+    assert abs((found[0] - azimuth + 180) % 360 - 180) <= 15
+    assert abs(found[1] - elevation) <= 10
+    assert report["pixels_changed"] == 0
