@@ -687,7 +687,7 @@ class Detector:
                 self.classifiers.append(Classifier.fit([self._difference(*pair, k)[0] for pair in pairs], config))
         self.suns = self._suns() if config.method.statistical and config.shadows and not self.grey else None
 
-    def _suns(self, cell_m: float = 1.0, size: int = 1024) -> list[tuple[float, float]] | None:
+    def _suns(self, cell_m: float = 1.0, size: int = 512) -> list[tuple[float, float]] | None:
         """Each epoch's sun, found from its DSM (the highest of each cell, as the casters are)
         and orthophoto read whole at ≥ ``cell_m`` (at most ``size`` px a side); None unless
         every epoch has a DSM that casts shadows. Sets ``self.reach``, how far (grid px) a

@@ -84,7 +84,7 @@ def find_sun(dsm: np.ndarray, grey: np.ndarray, valid: np.ndarray, res: float) -
     dark = darkness(grey, valid, res)
 
     def score(sun: tuple[float, float]) -> float:
-        shade = cast_shadows(dsm, res, sun) & valid
+        shade = cast_shadows(dsm, res, sun, MAX_REACH_M) & valid
         share = shade.sum() / max(valid.sum(), 1)
         if shade.sum() < 10 or share > 0.5:
             return -np.inf
