@@ -9,7 +9,7 @@ import rasterio
 from click.testing import CliRunner
 from rasterio.transform import from_origin
 
-from aeromap.change import ChangeConfig, Method, metrics, run_change, scores
+from aeromap.change import ChangeConfig, Method, epoch_pairs, lasting, metrics, run_change, scores
 from aeromap.cli import main
 from aeromap.errors import InputError
 from aeromap.geodesy import lla_to_world, utm_crs
@@ -200,3 +200,15 @@ def test_pca_projection_by_filters_equals_the_explicit_one():
     np.testing.assert_allclose(classifier.features(diff).reshape(explicit.shape), explicit, atol=1e-5)
     labels = classifier.kmeans.predict(explicit).reshape(diff.shape)
     np.testing.assert_array_equal(classifier.predict(diff), np.isin(labels, classifier.change))
+
+
+def test_a_change_must_last():
+    """Three epochs: pairs (0, 1), (0, 2) and (1, 2). A new roof shows against the first twice
+    and not between the later two; a car parked on the second date only shows once; a pitched
+    roof's faces under three suns differ every time."""
+    assert epoch_pairs(3) == [(0, 1), (0, 2), (1, 2)] and epoch_pairs(2) == [(0, 1)]
+    roof, car, faces = (np.zeros((4, 4), bool) for _ in range(3))
+    roof[0, 0] = car[1, 1] = faces[2, 2] = True
+    masks = [roof | car | faces, roof | faces, car | faces]
+    np.testing.assert_array_equal(lasting(masks, 2), roof)
+    np.testing.assert_array_equal(lasting(masks[:1], 1), masks[0])
