@@ -57,4 +57,4 @@ def test_three_epochs_halve_the_false_changes(site, tmp_path):
     three = change_scores(tmp_path / "three" / "change.tif", lasting)   # t1's cars left again: not lasting
     print(f"false changes: pair {pair['fp']} cells, three epochs {three['fp']}; F1 {pair['f1']:.3f}, {three['f1']:.3f}")
     assert three["fp"] <= 0.5 * pair["fp"]               # today 0.43 ×
-    assert three["recall"] >= 0.95 * pair["recall"]       # what lasted is still found (today 0.78 against 0.76)
+    assert three["recall"] >= 0.95 * pair["recall"]       # what lasted is still found (today 0.77 against 0.75)
