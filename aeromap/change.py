@@ -897,8 +897,9 @@ def run_change(paths: list[str | Path], out: str | Path, config: ChangeConfig = 
     With three or more epochs each later one is compared with the first, written as
     ``change_<i>.tif``, and each with the next; ``change.tif`` is what :func:`lasting` keeps: a
     change must persist in every later epoch and not change again between them, so a shadow or
-    a car seen once drops out, and so does what looks different every time (a pitched roof's
-    faces under each sun, a field's texture), even when the first epoch is the odd one.
+    a car seen once on a later date drops out, and so does what looks different every time (a
+    pitched roof's faces under each sun, a field's texture). What only the first epoch shows
+    cannot be told from a change that lasted.
     """
     paths = [raster_of(Path(p)) for p in paths]
     out = Path(out)
