@@ -69,8 +69,8 @@ def large_pair(folder: Path, mpx: float) -> tuple[Path, Path]:
 
 #: the leave-one-set-out grids of the statistical methods (the rest of ChangeConfig stays at its defaults)
 GRIDS = {
-    Method.IRMAD: [dict(significance=a, sigma=sigma, shadows=s)
-                   for a in (1e-2, 1e-4) for sigma in (1.0, 2.0) for s in (False, True)],
+    Method.IRMAD: [dict(significance=a, sigma=sigma, smoothness=k, shadows=s)
+                   for a in (1e-2, 1e-4) for sigma in (1.0, 2.0) for k in (1.0, 2.0, 4.0) for s in (False, True)],
     Method.LEARNT: [dict(significance=a, sigma=1.0, shadows=s) for a in (1e-2, 1e-4) for s in (False, True)],
 }
 
@@ -201,7 +201,7 @@ def print_scores(sets: dict[str, list], tmp: Path) -> None:
         print(f"{name} left out: chosen on the others: {label}")
     overall = max(candidates, key=lambda c: np.mean([candidates[c][n]["f1"] for n in names]))
     print(f"best on all sets: {overall}; ChangeConfig() is {ChangeConfig().method.value} "
-          f"significance={ChangeConfig().significance} smoothness={ChangeConfig().smoothness} "
+          f"significance={ChangeConfig().significance} sigma={ChangeConfig().sigma} smoothness={ChangeConfig().smoothness} "
           f"shadows={ChangeConfig().shadows}")
 
 
