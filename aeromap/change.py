@@ -188,36 +188,31 @@ class Stack:
     def read(self, i: int, window: Window) -> tuple[np.ndarray, np.ndarray]:
         """RGB (rows, cols, 3) uint8 and validity (rows, cols) of epoch ``i`` in ``window``
         (which may reach beyond the grid: outside is invalid)."""
-        rows, cols = int(window.height), int(window.width)
-        rgb = np.zeros((rows, cols, 3), np.uint8)
-        valid = np.zeros((rows, cols), bool)
-        r0, c0 = max(int(window.row_off), 0), max(int(window.col_off), 0)
-        r1 = min(int(window.row_off) + rows, self.shape[0])
-        c1 = min(int(window.col_off) + cols, self.shape[1])
-        if r1 <= r0 or c1 <= c0:
-            return rgb, valid
-        with self.lock:
-            data = self.readers[i].read(window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
-        bands = _three_bands(data)
-        inner = (slice(r0 - int(window.row_off), r1 - int(window.row_off)),
-                 slice(c0 - int(window.col_off), c1 - int(window.col_off)))
-        rgb[inner] = np.moveaxis(bands.filled(0), 0, 2)
-        valid[inner] = ~np.ma.getmaskarray(bands).any(axis=0)
-        return rgb, valid
+        bands = _three_bands(self._read_inside(self.readers[i], window))
+        return np.moveaxis(bands.filled(0), 0, 2).astype(np.uint8), ~np.ma.getmaskarray(bands).any(axis=0)
 
     def heights(self, i: int, window: Window) -> np.ndarray:
         """Epoch ``i``'s DSM over ``window`` (which may reach beyond the grid): (rows, cols)
         float32 m; holes and the outside at the lowest height read."""
+        data = self._read_inside(self.surfaces[i], window)[0]
+        return np.asarray(data.filled(float(data.min()) if data.count() else 0.0), np.float32)
+
+    def _read_inside(self, vrt: WarpedVRT, window: Window) -> np.ma.MaskedArray:
+        """``vrt``'s bands over ``window`` of the grid, (bands, rows, cols), masked where the
+        window reaches beyond the grid (a WarpedVRT reads no further)."""
         rows, cols = int(window.height), int(window.width)
         r0, c0 = max(int(window.row_off), 0), max(int(window.col_off), 0)
         r1 = min(int(window.row_off) + rows, self.shape[0])
         c1 = min(int(window.col_off) + cols, self.shape[1])
-        out = np.ma.masked_all((rows, cols), np.float32)
+        values = np.zeros((vrt.count, rows, cols), vrt.dtypes[0])
+        mask = np.ones(values.shape, bool)
         if r1 > r0 and c1 > c0:
             with self.lock:
-                data = self.surfaces[i].read(1, window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
-            out[r0 - int(window.row_off):r1 - int(window.row_off), c0 - int(window.col_off):c1 - int(window.col_off)] = data
-        return np.asarray(out.filled(float(out.min()) if out.count() else 0.0), np.float32)
+                data = vrt.read(window=Window(c0, r0, c1 - c0, r1 - r0), masked=True)
+            inner = (slice(None), slice(r0 - int(window.row_off), r1 - int(window.row_off)),
+                     slice(c0 - int(window.col_off), c1 - int(window.col_off)))
+            values[inner], mask[inner] = data.data, np.ma.getmaskarray(data)
+        return np.ma.MaskedArray(values, mask)
 
     def close(self) -> None:
         for vrt in (*self.readers, *(s for s in self.surfaces if s is not None)):
