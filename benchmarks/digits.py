@@ -11,25 +11,35 @@ renjith meter crops (``gt.txt``). ssocr (Debian package ``ssocr``), when on the 
 the best single configuration found for these photos (``-d -1 -c digits -T closing 1``); it has
 no decimal point in that configuration, so both tools are also scored on the digits alone.
 
-Synthetic sequences (``aeromap.digits.simulate``, 640 × 480): per mode, the share of periods whose
-voted reading is right and the frames per second of reading alone (rendering not timed; the
-hovering method's decision tree is trained once before).
+Three readers on each set: the hand-tuned rules (``read_image``, still the default), the learnt
+recogniser on the whole image (``learnt row``: ``read_row``, the set's crops as they are) and on
+the display it finds in the photo (``learnt photo``: ``read_photo``). None of these photos was
+used to train or tune the learnt one. Per set:
+exact, digits-only and integer-part rates, the share read with confidence ≥ 0.9 and how many of
+those are right, and milliseconds per photo.
+
+Synthetic sequences (``aeromap.digits.simulate``, 640 × 480): per sequence, the share of periods
+whose voted reading is right and the frames per second of reading alone (rendering not timed).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import re
 import shutil
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
 import cv2
 
+from aeromap.digits.find import read_photo
 from aeromap.digits.image import read_image
+from aeromap.digits.recognise import read_row
 from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
 from aeromap.digits.simulate import PanelSpec, panel_sequence, true_periods
 from aeromap.digits.skeleton import classifier
@@ -66,40 +76,97 @@ def digits_only(text: str) -> str:
     return re.sub(r"[^0-9]", "", text)
 
 
-def score_set(name: str, pairs: list[tuple[Path, str]], show: bool) -> dict:
-    """Exact and digits-only rates of aeromap and (if installed) ssocr on one set."""
-    have_ssocr = shutil.which("ssocr") is not None
-    row = {"set": name, "photos": len(pairs), "exact": 0, "digits": 0, "ssocr_exact": None, "ssocr_digits": None}
-    if have_ssocr:
-        row["ssocr_exact"] = row["ssocr_digits"] = 0
-    seconds = 0.0
-    for path, truth in pairs:
-        image = cv2.imread(str(path))
-        t = time.perf_counter()
-        text = read_image(image).text if image is not None else ""
-        seconds += time.perf_counter() - t
-        row["exact"] += text == truth
-        row["digits"] += digits_only(text) == digits_only(truth)
-        if show and text != truth:
-            print(f"  {name}: {path.name}: read {text!r}, truth {truth!r}")
-        if have_ssocr:
-            s = ssocr_read(path)
-            row["ssocr_exact"] += s == truth
-            row["ssocr_digits"] += digits_only(s) == digits_only(truth)
-    row["ms_per_photo"] = round(1000 * seconds / max(len(pairs), 1), 1)
-    return row
+def _rules(image) -> tuple[str, float]:
+    r = read_image(image)
+    return r.text, r.confidence
 
 
-SEQUENCES = {
-    "static LED, flicker": PanelSpec(seed=11, motion="static", periods=12, frames_per_period=15, blank_segments=0.2),
-    "moving LED": PanelSpec(seed=12, motion="moving", periods=12, frames_per_period=15),
-    "static LCD": PanelSpec(seed=13, motion="static", display="lcd", periods=12, frames_per_period=15),
-    "moving LCD": PanelSpec(seed=15, motion="moving", display="lcd", periods=12, frames_per_period=15),
-    "static 4-digit LED": PanelSpec(seed=16, motion="static", digits=4, decimal_point=True,
-                                    periods=12, frames_per_period=15),
-    "moving 4-digit LED": PanelSpec(seed=14, motion="moving", digits=4, decimal_point=True,
-                                    periods=12, frames_per_period=15),
-}
+def _learnt_row(image) -> tuple[str, float]:
+    r = read_row(image)
+    return r.text, r.confidence
+
+
+def _learnt_photo(image) -> tuple[str, float]:
+    r = read_photo(image)
+    return r.text, r.confidence
+
+
+#: name → (image → (text, confidence)): the hand-tuned rules (``read_image``, the default), the
+#: learnt recogniser on the whole image (the set's crop as it is), and on the display it finds.
+READERS = {"rules": _rules, "learnt row": _learnt_row, "learnt photo": _learnt_photo}
+
+
+def simulated_frames(seeds: range = range(700, 730)) -> list[tuple[Path, str]]:
+    """(frame file, reading) of single frames of the panel simulator (LED and LCD, 1–5 digits,
+    a hovering camera), written to a temporary folder: photos with the display somewhere on a
+    wall full of clutter, with exact truth."""
+    folder = Path(tempfile.mkdtemp(prefix="aeromap-digit-frames-"))
+    pairs = []
+    for seed in seeds:
+        for display in ("led", "lcd"):
+            digits = 1 + seed % 5
+            spec = PanelSpec(seed=seed, display=display, motion="moving", digits=digits, decimal_point=digits > 1,
+                             periods=1, frames_per_period=1)
+            frame = next(iter(panel_sequence(spec)))
+            path = folder / f"{seed}_{display}.png"
+            cv2.imwrite(str(path), frame.image)
+            pairs.append((path, frame.text.strip()))
+    return pairs
+
+
+def score_set(name: str, pairs: list[tuple[Path, str]], show: bool) -> list[dict]:
+    """Per reader (and ssocr, if installed): exact and digits-only rates, integer part right,
+    milliseconds per photo, and the calibration: the share of readings with confidence ≥ 0.9 and
+    how many of them are right."""
+    images = [(cv2.imread(str(p)), truth, p) for p, truth in pairs]
+    rows = []
+    for reader, read in READERS.items():
+        row = {"set": name, "reader": reader, "photos": len(pairs), "exact": 0, "digits": 0, "integer": 0,
+               "sure": 0, "sure_right": 0}
+        seconds = 0.0
+        for image, truth, path in images:
+            t = time.perf_counter()
+            text, confidence = read(image) if image is not None else ("", 0.0)
+            seconds += time.perf_counter() - t
+            row["exact"] += text == truth
+            row["digits"] += digits_only(text) == digits_only(truth)
+            row["integer"] += text.split(".")[0] == truth.split(".")[0]
+            row["sure"] += confidence >= 0.9
+            row["sure_right"] += confidence >= 0.9 and text == truth
+            if show and text != truth:
+                print(f"  {name} [{reader}]: {path.name}: read {text!r} ({confidence:.2f}), truth {truth!r}")
+        row["ms_per_photo"] = round(1000 * seconds / max(len(pairs), 1), 1)
+        rows.append(row)
+    if shutil.which("ssocr") is not None:
+        reads = [ssocr_read(p) if p.exists() else "" for _, _, p in images]
+        rows.append({"set": name, "reader": "ssocr", "photos": len(pairs),
+                     "exact": sum(s == t for s, (_, t, _) in zip(reads, images)),
+                     "digits": sum(digits_only(s) == digits_only(t) for s, (_, t, _) in zip(reads, images)),
+                     "integer": sum(s.split(".")[0] == t.split(".")[0] for s, (_, t, _) in zip(reads, images)),
+                     "sure": None, "sure_right": None, "ms_per_photo": None})
+    return rows
+
+
+def _print_rows(rows: list[dict]) -> None:
+    for r in rows:
+        n = r["photos"]
+        sure = "-" if r["sure"] is None else f"{r['sure'] / n:6.0%} {r['sure_right'] / max(r['sure'], 1):6.0%}"
+        ms = "-" if r["ms_per_photo"] is None else f"{r['ms_per_photo']:.0f}"
+        print(f"{r['set']:32s} {r['reader']:13s} {n:5d} {r['exact'] / n:6.1%} {r['digits'] / n:7.1%} "
+              f"{r['integer'] / n:8.1%} {sure:>14s} {ms:>6s}")
+
+
+def _sequences() -> dict[str, PanelSpec]:
+    """LED (with refresh flicker) and LCD, landed and hovering, 1 and 4 digits, readings that
+    last 15 frames and 4 frames: 16 sequences of 12 periods, each its own seed."""
+    specs = {}
+    for k, (display, motion, digits, frames) in enumerate(itertools.product(
+            ("led", "lcd"), ("static", "moving"), (1, 4), (15, 4))):
+        flicker = 0.2 if display == "led" and motion == "static" else 0.0
+        name = f"{motion} {digits}-digit {display.upper()}, {frames} frames"
+        specs[name] = PanelSpec(seed=300 + k, display=display, motion=motion, digits=digits, decimal_point=digits > 1,
+                                periods=12, frames_per_period=frames, blank_segments=flicker)
+    return specs
 
 
 def score_sequence(name: str, spec: PanelSpec) -> dict:
@@ -122,30 +189,30 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--show-misses", action="store_true")
     args = parser.parse_args()
-    results = {"real": [], "synthetic": []}
+    results = {"sets": [], "sequences": []}
     gas = args.data / "sevenseg_gaspumpocr" / "tests"
     sets = [("gaspump single_line", gas / "single_line", gaspump),
             ("gaspump single_line_not_cropped", gas / "single_line_not_cropped", gaspump),
             ("renjith meter crops", args.data / "sevenseg_renjith_meter_crops" / "data" / "ocr_training_data", renjith)]
-    print(f"{'set':34s} {'photos':>6s} {'exact':>7s} {'digits':>7s} {'ssocr exact':>12s} {'ssocr digits':>13s} {'ms':>6s}")
+    print(f"{'set':32s} {'reader':13s} {'n':>5s} {'exact':>6s} {'digits':>7s} {'integer':>8s} "
+          f"{'conf>=0.9, right':>16s} {'ms':>6s}")
     for name, folder, load in sets:
         if not folder.exists():
             print(f"{name}: {folder} not found, skipped")
             continue
-        r = score_set(name, load(folder), args.show_misses)
-        results["real"].append(r)
-        print(f"{name:34s} {r['photos']:6d} {r['exact']:7d} {r['digits']:7d} "
-              f"{r['ssocr_exact'] if r['ssocr_exact'] is not None else '-':>12} "
-              f"{r['ssocr_digits'] if r['ssocr_digits'] is not None else '-':>13} {r['ms_per_photo']:6.1f}")
-    t = time.perf_counter()
-    classifier()           # the hovering method's decision tree, trained once per process
-    print(f"\nskeleton decision tree trained in {time.perf_counter() - t:.1f} s (once per process, not timed below)")
-    print(f"\n{'sequence (640x480)':22s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} "
+        rows = score_set(name, load(folder), args.show_misses)
+        results["sets"].extend(rows)
+        _print_rows(rows)
+    rows = score_set("simulated panel frames", simulated_frames(), args.show_misses)
+    results["sets"].extend(rows)
+    _print_rows(rows)
+    classifier()           # the hovering method's decision tree, trained once per process (not timed)
+    print(f"\n{'sequence (640x480)':32s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} "
           f"{'frames right':>12s} {'fps':>6s}")
-    for name, spec in SEQUENCES.items():
+    for name, spec in _sequences().items():
         r = score_sequence(name, spec)
-        results["synthetic"].append(r)
-        print(f"{name:22s} {r['frames']:6d} {r['periods']:7d} {r['periods_right']:11.1%} "
+        results["sequences"].append(r)
+        print(f"{name:32s} {r['frames']:6d} {r['periods']:7d} {r['periods_right']:11.1%} "
               f"{r['frames_right']:12.1%} {r['fps']:6.1f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

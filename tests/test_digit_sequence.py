@@ -113,3 +113,17 @@ def test_digits_command_reads_a_video(tmp_path):
     assert sum(x["type"] == "frame" for x in lines) == 16
     periods = [x["text"] for x in lines if x["type"] == "period"]
     assert periods == [frames[0].text.strip(), frames[8].text.strip()]
+
+
+def test_a_change_of_reading_ends_the_integration(tmp_path):
+    """Two readings of four frames each: two periods, "6" then "3" (integrated together, the
+    frames across the change would read "8")."""
+    runner = CliRunner()
+    assert runner.invoke(main, ["simulate-panel", str(tmp_path / "p"), "--periods", "2",
+                                "--frames-per-period", "4"]).exit_code == 0
+    truth = json.loads((tmp_path / "p" / "truth.json").read_text())["frames"]
+    result = runner.invoke(main, ["digits", str(tmp_path / "p"), "--json", "--polarity", "bright"])
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    periods = [x for x in lines if x["type"] == "period"]
+    assert [p["text"] for p in periods] == [truth[0]["text"], truth[4]["text"]] == ["6", "3"]
+    assert [(p["first_frame"], p["last_frame"]) for p in periods] == [(0, 3), (4, 7)]

@@ -4,7 +4,8 @@ A drone watching a panel sees the same reading for many frames, then a new one. 
 face is found in each frame (:mod:`aeromap.digits.face`) and the frame rectified into the face's
 own frame, where the digits stay put: landed (``static``, the first corners kept) or hovering
 (``moving``, the corners followed frame by frame through drift and rolling-shutter wobble). There
-the last frames are integrated (the brightest value per pixel, ink made bright), so that segments
+the frames since the reading last changed (at most the last three) are integrated (the
+brightest value per pixel, ink made bright), so that segments
 dark in one frame (LED multiplexing, flicker) are lit; once the integral of all frames shows an
 '8' in every digit cell, the layout is learnt once and each frame is read by templates
 (:mod:`aeromap.digits.static`); until then the integrated frames are read on their own
@@ -118,7 +119,8 @@ def color_likeness(frame: np.ndarray, color: str) -> np.ndarray:
     that a red or green LED is as bright as a white one; for a named ``color``, weighted by how
     close the hue of its neighbourhood (the segment's glow: a lit core is nearly white) is to that
     colour's, fading to 0 at 25 hue steps (of 180)."""
-    value = frame.max(axis=2)
+    b, g, r = cv2.split(frame)
+    value = cv2.max(cv2.max(b, g), r)             # numpy's max over the channel axis is 10 × slower
     if color == "any":
         return value
     hue = cv2.cvtColor(cv2.GaussianBlur(frame, (0, 0), 2.0), cv2.COLOR_BGR2HSV)[..., 0].astype(np.float32)
@@ -168,6 +170,7 @@ class SequenceReader:
 
     def _forget_layout(self) -> None:
         self._recent.clear()
+        self._gone: np.ndarray | None = None
         self._integral: np.ndarray | None = None
         self._model: PanelModel | None = None
         self._misses = 0
@@ -210,6 +213,7 @@ class SequenceReader:
         if quad is None:
             return "", 0.0, None
         face = rectify(image, face_homography(quad, self._face_size), self._face_size)
+        self._end_window_on_change(face)
         self._recent.append(face)
         recent = np.max(np.stack(self._recent), axis=0)
         self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
@@ -226,6 +230,26 @@ class SequenceReader:
         if learn:
             self._fit_layout(recent, reading)
         return (reading.text, reading.confidence, quad) if reading.valid else ("", 0.0, quad)
+
+    def _end_window_on_change(self, face: np.ndarray) -> None:
+        """Empty the integration window if ``face`` shows another reading than the window: ink
+        where no frame of it had ink, or (two frames in a row) no ink where it had ink. One
+        frame missing ink is LED flicker; the same ink missing twice is a reading that changed."""
+        if not self._recent:
+            self._gone = None
+            return
+        before = np.max(np.stack(self._recent), axis=0)
+        level, _ = cv2.threshold(before, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        lit_before, lit_now = _solid(before > level), _solid(face > level)
+        ink = max(int(lit_before.sum()), 1)
+        gone = lit_before & ~lit_now
+        if (lit_now & ~lit_before).sum() > CHANGED * ink:
+            self._recent.clear()
+        elif self._gone is not None and (gone & self._gone).sum() > CHANGED * ink:
+            last = self._recent[-1]
+            self._recent.clear()
+            self._recent.append(last)
+        self._gone = gone
 
     def _track(self, track: np.ndarray, image: np.ndarray) -> np.ndarray | None:
         """The face's corners in ``track``: near the last ones, else anew among the candidates
@@ -264,6 +288,15 @@ class SequenceReader:
         model = fit_panel(self._integral, reading) if reading.valid else None
         if model is not None and (not now.valid or read_panel(model, recent)[0] == now.text):
             self._model = model
+
+
+#: A reading changed when ink appears or disappears over more than this share of the ink.
+CHANGED = 0.08
+
+
+def _solid(mask: np.ndarray) -> np.ndarray:
+    """``mask`` without specks of noise (an opening by 3 × 3)."""
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
 
 
 def read_frames(frames: Iterable[tuple[str, np.ndarray]], mode: str = "auto",
