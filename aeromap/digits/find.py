@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aeromap.digits.image import Box, _next_in_row, components, glyph_boxes, ink_response, panels, to_gray
+from aeromap.digits.image import Box, components, digit_rows, glyph_boxes, ink_response, panels, to_gray
 from aeromap.digits.recognise import RowReading, read_rows
 
 #: The longer side of the image the strokes are sought in (pixels).
@@ -39,25 +39,6 @@ class PhotoReading:
     box: Box | None
 
 
-def _rows(glyphs: list[Box]) -> list[list[Box]]:
-    """Every maximal row of digit-shaped glyphs, each once, left to right: grown from each glyph
-    (at least 8 px tall, 8–95 % as wide as tall) to the nearest that can follow it on either side
-    (:func:`aeromap.digits.image.next_in_row`)."""
-    shaped = sorted((g for g in glyphs if g.h >= 8 and 0.08 * g.h <= g.w <= 0.95 * g.h), key=lambda g: g.x0)
-    rows, seen = [], set()
-    for seed in shaped:
-        row = [seed]
-        while nxt := [g for g in shaped if _next_in_row(row[-1], g)]:
-            row.append(min(nxt, key=lambda g: g.x0))
-        while prev := [g for g in shaped if _next_in_row(g, row[0])]:
-            row.insert(0, max(prev, key=lambda g: g.x1))
-        key = tuple((g.x0, g.y0) for g in row)
-        if key not in seen:
-            seen.add(key)
-            rows.append(row)
-    return rows
-
-
 def proposals(gray: np.ndarray) -> list[Box]:
     """Boxes (image pixels) around the rows of digit-like strokes in a (H, W) uint8 image, the
     tallest rows first, margins included, clipped to the image."""
@@ -68,7 +49,7 @@ def proposals(gray: np.ndarray) -> list[Box]:
         for stroke in (None, min(small.shape) / 18.0, min(small.shape) / 40.0):
             _, ink = ink_response(small, dark, stroke)
             glyphs = glyph_boxes(components(ink, max(4, ink.size // 20000)))
-            for row in _rows(glyphs):
+            for row in digit_rows(glyphs):
                 h = float(np.median([g.h for g in row]))
                 x0, x1 = min(g.x0 for g in row), max(g.x1 for g in row)
                 y0, y1 = min(g.y0 for g in row), max(g.y1 for g in row)

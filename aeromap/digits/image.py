@@ -241,24 +241,29 @@ def _next_in_row(a: Box, b: Box) -> bool:
             and overlap >= 0.75 * min(a.h, b.h) and 0.8 <= b.h / a.h <= 1.25)
 
 
-def digit_row(glyphs: list[Box]) -> list[Box]:
-    """The row of digit-shaped glyphs with the most height in it, left to right.
+def digit_rows(glyphs: list[Box]) -> list[list[Box]]:
+    """Every row of digit-shaped glyphs, each left to right, in the order of their leftmost seeds.
 
     Digit-shaped: at least 8 px tall, width 8–95 % of the height. A row grows from each glyph to
-    the nearest one on either side that can neighbour it (:func:`_next_in_row`). Text around a
-    display (labels, units) is smaller.
+    the nearest one on either side that can neighbour it (:func:`_next_in_row`); rows grown from
+    different glyphs may be the same row.
     """
     shaped = sorted((g for g in glyphs if g.h >= 8 and 0.08 * g.h <= g.w <= 0.95 * g.h), key=lambda g: g.x0)
-    best: list[Box] = []
+    rows = []
     for seed in shaped:
         row = [seed]
         while nxt := [g for g in shaped if _next_in_row(row[-1], g)]:
             row.append(min(nxt, key=lambda g: g.x0))
         while prev := [g for g in shaped if _next_in_row(g, row[0])]:
             row.insert(0, max(prev, key=lambda g: g.x1))
-        if sum(g.h for g in row) > sum(g.h for g in best):
-            best = row
-    return best
+        rows.append(row)
+    return rows
+
+
+def digit_row(glyphs: list[Box]) -> list[Box]:
+    """The row of digit-shaped glyphs (:func:`digit_rows`) with the most height in it. Text
+    around a display (labels, units) is smaller."""
+    return max(digit_rows(glyphs), key=lambda row: sum(g.h for g in row), default=[])
 
 
 # --------------------------------------------------------------------------- cells
