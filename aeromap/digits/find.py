@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from aeromap.digits.image import Box, components, digit_rows, glyph_boxes, ink_response, panels, to_gray
@@ -43,7 +44,7 @@ def proposals(gray: np.ndarray) -> list[Box]:
     """Boxes (image pixels) around the rows of digit-like strokes in a (H, W) uint8 image, the
     tallest rows first, margins included, clipped to the image."""
     f = min(1.0, WORK_SIZE / max(gray.shape))
-    small = gray if f == 1.0 else _resize(gray, f)
+    small = gray if f == 1.0 else cv2.resize(gray, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
     found: dict[tuple[int, int, int, int], float] = {}
     for dark in (True, False):
         for stroke in (None, min(small.shape) / 18.0, min(small.shape) / 40.0):
@@ -60,12 +61,6 @@ def proposals(gray: np.ndarray) -> list[Box]:
     boxes = [Box(max(0, b[0]), max(0, b[1]), min(W, b[2]), min(H, b[3]))
              for b in sorted(found, key=found.get, reverse=True)]
     return _distinct([b for b in boxes if b.w >= 8 and b.h >= 8])[:MAX_PROPOSALS]
-
-
-def _resize(gray: np.ndarray, f: float) -> np.ndarray:
-    import cv2
-
-    return cv2.resize(gray, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
 
 
 def _distinct(boxes: list[Box], iou: float = 0.85) -> list[Box]:
