@@ -93,6 +93,7 @@ def read_photo(image: np.ndarray) -> PhotoReading:
 
 
 def _part_of_longer(box: Box, reading: RowReading, boxes: list[Box], readings: list[RowReading]) -> bool:
+    """Whether a box mostly (80 %) inside another reads, sure enough, longer digits that contain its own."""
     digits = reading.text.replace(".", "")
     for b, r in zip(boxes, readings):
         inside = _overlap(box, b) >= 0.8 * box.w * box.h
@@ -102,4 +103,5 @@ def _part_of_longer(box: Box, reading: RowReading, boxes: list[Box], readings: l
 
 
 def _overlap(a: Box, b: Box) -> int:
+    """Pixels two boxes share."""
     return max(0, min(a.x1, b.x1) - max(a.x0, b.x0)) * max(0, min(a.y1, b.y1) - max(a.y0, b.y0))
