@@ -207,7 +207,8 @@ class SequenceReader:
 
     def _read_face(self, image: np.ndarray, track: np.ndarray) -> tuple[str, float, np.ndarray | None]:
         """Find the face in ``track`` (near where it was), rectify ``image`` (the ink, bright)
-        into it, integrate the last frames there and read them: through the layout learnt from
+        into it, integrate the frames since the reading last changed (at most the last few) and
+        read them: through the layout learnt from
         the integral of all frames once there is one, else on their own."""
         quad = self._track(track, image)
         if quad is None:
