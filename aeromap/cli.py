@@ -552,8 +552,10 @@ def coverage(folder: Path, out, area, ground_height) -> None:
 @click.option("--color", default="auto", show_default=True,
               help="LED colour (red, orange, yellow, green, cyan, blue, magenta), any (brightest channel) "
                    "or auto (any for --polarity bright, else grey levels).")
+@click.option("--reader", type=click.Choice(["learnt", "rules"]), default="learnt", show_default=True,
+              help="learnt: the recogniser trained on synthetic displays; rules: the hand-tuned reader.")
 @friendly_errors
-def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, color: str) -> None:
+def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, color: str, reader: str) -> None:
     """Read seven-segment displays in images, folders of frames or videos.
 
     Prints each frame's reading and confidence, then, for a video or a folder of frames, the
@@ -565,7 +567,7 @@ def digits(inputs: tuple[Path, ...], as_json: bool, mode: str, polarity: str, co
     from aeromap.digits.sequence import VIDEO_SUFFIXES, frames_of, read_frames, vote
 
     readings = []
-    for r in read_frames(frames_of(inputs), mode, polarity, color):
+    for r in read_frames(frames_of(inputs), mode, polarity, color, reader):
         readings.append(r)
         if as_json:
             quad = None if r.quad is None else [[round(float(x), 1), round(float(y), 1)] for x, y in r.quad]

@@ -18,8 +18,9 @@ used to train or tune the learnt one. Per set:
 exact, digits-only and integer-part rates, the share read with confidence ≥ 0.9 and how many of
 those are right, and milliseconds per photo.
 
-Synthetic sequences (``aeromap.digits.simulate``, 640 × 480): per sequence, the share of periods
-whose voted reading is right and the frames per second of reading alone (rendering not timed).
+Synthetic sequences (``aeromap.digits.simulate``, 640 × 480): per sequence and reader (learnt,
+rules), the share of periods whose voted reading is right and the frames per second of reading
+alone (rendering not timed).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ import cv2
 from aeromap.digits.find import read_photo
 from aeromap.digits.image import read_image
 from aeromap.digits.recognise import read_row
+from aeromap.digits.sequence import READERS as SEQUENCE_READERS
 from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
 from aeromap.digits.simulate import PanelSpec, panel_sequence, true_periods
 from aeromap.digits.skeleton import classifier
@@ -169,16 +171,17 @@ def _sequences() -> dict[str, PanelSpec]:
     return specs
 
 
-def score_sequence(name: str, spec: PanelSpec) -> dict:
-    """Voted period accuracy and reading speed on one synthetic sequence."""
+def score_sequence(name: str, spec: PanelSpec, reader: str) -> dict:
+    """Voted period accuracy and reading speed of one reader (``SequenceReader``'s ``reader``) on
+    one synthetic sequence."""
     frames = list(panel_sequence(spec))
     mode = "static" if spec.motion == "static" else "moving"
-    reader = SequenceReader(mode, "dark" if spec.display == "lcd" else "bright")
+    sequence = SequenceReader(mode, "dark" if spec.display == "lcd" else "bright", reader=reader)
     t = time.perf_counter()
-    readings: list[FrameReading] = [reader.read(f"{i}", f.image) for i, f in enumerate(frames)]
+    readings: list[FrameReading] = [sequence.read(f"{i}", f.image) for i, f in enumerate(frames)]
     seconds = time.perf_counter() - t
     frame_rate = sum(r.text == f.text.strip() for r, f in zip(readings, frames)) / len(frames)
-    return {"sequence": name, "frames": len(frames), "periods": len(true_periods(frames)),
+    return {"sequence": name, "reader": reader, "frames": len(frames), "periods": len(true_periods(frames)),
             "periods_right": round(period_accuracy(vote(readings), true_periods(frames)), 3),
             "frames_right": round(frame_rate, 3), "fps": round(len(frames) / seconds, 1)}
 
@@ -207,12 +210,12 @@ def main() -> None:
     results["sets"].extend(rows)
     _print_rows(rows)
     classifier()           # the hovering method's decision tree, trained once per process (not timed)
-    print(f"\n{'sequence (640x480)':32s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} "
+    print(f"\n{'sequence (640x480)':32s} {'reader':7s} {'frames':>6s} {'periods':>7s} {'voted right':>11s} "
           f"{'frames right':>12s} {'fps':>6s}")
-    for name, spec in _sequences().items():
-        r = score_sequence(name, spec)
+    for (name, spec), reader in itertools.product(_sequences().items(), SEQUENCE_READERS):
+        r = score_sequence(name, spec, reader)
         results["sequences"].append(r)
-        print(f"{name:32s} {r['frames']:6d} {r['periods']:7d} {r['periods_right']:11.1%} "
+        print(f"{name:32s} {reader:7s} {r['frames']:6d} {r['periods']:7d} {r['periods_right']:11.1%} "
               f"{r['frames_right']:12.1%} {r['fps']:6.1f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

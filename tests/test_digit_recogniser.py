@@ -6,6 +6,7 @@ The bars are today's figures (the issue's: meters 90 %, gas pumps 95 %, confiden
 
 from __future__ import annotations
 
+import itertools
 import re
 
 import cv2
@@ -14,7 +15,16 @@ import pytest
 from conftest import shared
 
 from aeromap.digits.find import read_photo
-from aeromap.digits.recognise import CHARS, INPUT_HEIGHT, INPUT_WIDTH, best_path, fit_input, model_info, read_rows
+from aeromap.digits.recognise import (
+    CHARS,
+    INPUT_HEIGHT,
+    INPUT_WIDTH,
+    best_path,
+    fit_input,
+    model_info,
+    read_rows,
+    text_log_probability,
+)
 from aeromap.digits.rows import render_row
 
 
@@ -39,14 +49,32 @@ def test_fit_input_keeps_the_aspect_and_pads_with_the_median():
     assert width == INPUT_WIDTH and wide.shape == (INPUT_HEIGHT, INPUT_WIDTH, 3)
 
 
-def test_best_path_merges_repeats_drops_blanks_and_multiplies_the_top_probabilities():
+def test_best_path_merges_repeats_drops_blanks_and_scores_the_text_over_all_alignments():
     path = [0, 2, 2, 0, 2, 11, 11, 0, 6, 0]              # blank 1 1 blank 1 . . blank 5 blank
     p = np.full((len(path), len(CHARS) + 1), 0.01)
     p[np.arange(len(path)), path] = 0.9
     reading = best_path(np.log(p))
     assert reading.text == "11.5"
-    assert reading.confidence == pytest.approx(0.9 ** len(path))
+    assert reading.confidence == pytest.approx(np.exp(text_log_probability(np.log(p), "11.5")))
+    assert reading.confidence > 0.9 ** len(path)                 # more than its best alignment alone
     assert best_path(np.log(p), width=4 * 3).text == "1"      # columns past the row's width are padding
+    assert best_path(np.log(np.eye(len(CHARS) + 1)[[0, 0]] * 0.98 + 0.001)).confidence == 0.0
+
+
+@pytest.mark.parametrize("text", ["7", "11", "0.5", "303"])
+def test_the_text_probability_is_the_sum_over_every_alignment(text):
+    """Brute force: every path of T columns that collapses to the text (repeats merged, blanks
+    dropped), its column probabilities multiplied, summed."""
+    rng = np.random.default_rng(len(text))
+    columns, classes = 6, len(CHARS) + 1
+    log_p = np.log(rng.dirichlet(np.ones(classes), columns))
+    target = [CHARS.index(c) + 1 for c in text]
+    total = 0.0
+    for path in itertools.product(range(classes), repeat=columns):
+        collapsed = [k for i, k in enumerate(path) if k and (i == 0 or k != path[i - 1])]
+        if collapsed == target:
+            total += np.exp(log_p[np.arange(columns), path].sum())
+    assert np.exp(text_log_probability(log_p, text)) == pytest.approx(total, rel=1e-9)
 
 
 def test_the_shipped_weights_say_how_they_were_trained():
@@ -100,14 +128,23 @@ def _crop_reading(image):
 def test_meter_crops_are_read_where_the_rules_read_almost_none():
     """The 319 meter crops: the rules read 2."""
     rate, sure, sure_right = _scores(_meters(), _crop_reading)
-    assert rate >= 0.15, (rate, sure, sure_right)
+    assert rate >= 0.25, (rate, sure, sure_right)
 
 
 @pytest.mark.slow
 @pytest.mark.needs_shared_data
 def test_gaspump_cropped_photos_read_at_least_half():
     rate, sure, sure_right = _scores(_gaspump(shared("sevenseg_gaspumpocr", "tests", "single_line")), _crop_reading)
-    assert rate >= 0.5, (rate, sure, sure_right)
+    assert rate >= 0.55, (rate, sure, sure_right)
+
+
+@pytest.mark.slow
+@pytest.mark.needs_shared_data
+def test_gaspump_uncropped_photos_are_found_and_read():
+    """The 18 uncropped pump photos, no crop and no polarity given: 60 % exact."""
+    pairs = _gaspump(shared("sevenseg_gaspumpocr", "tests", "single_line_not_cropped"))
+    rate, sure, sure_right = _scores(pairs, read_photo)
+    assert rate >= 0.6, (rate, sure, sure_right)
 
 
 @pytest.mark.slow
@@ -126,4 +163,4 @@ def test_displays_are_found_and_read_in_whole_frames():
             frame = next(iter(panel_sequence(spec)))
             right += read_photo(frame.image).text == frame.text.strip()
             total += 1
-    assert right >= 0.5 * total
+    assert right >= 0.7 * total

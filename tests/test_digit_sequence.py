@@ -3,6 +3,7 @@ synthetic drone videos with exact truth, and the ``aeromap digits`` command's JS
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import cv2
@@ -10,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from aeromap.cli import main
-from aeromap.digits.sequence import FrameReading, SequenceReader, period_accuracy, vote
+from aeromap.digits.sequence import READERS, FrameReading, SequenceReader, period_accuracy, vote
 from aeromap.digits.simulate import PanelSpec, panel_sequence, true_periods, write_sequence
 
 
@@ -31,12 +32,12 @@ def test_period_accuracy_counts_the_truth_periods_covered_by_the_right_reading()
     assert period_accuracy(periods, [(0, 4, "5"), (5, 9, "8"), (10, 14, "9")]) == pytest.approx(2 / 3)
 
 
-def _period_rate(specs: list[PanelSpec], mode: str) -> float:
+def _period_rate(specs: list[PanelSpec], mode: str, reader: str = "learnt") -> float:
     right = total = 0
     for spec in specs:
         frames = list(panel_sequence(spec))
-        reader = SequenceReader(mode, "dark" if spec.display == "lcd" else "bright")
-        readings = [reader.read(str(i), f.image) for i, f in enumerate(frames)]
+        sequence = SequenceReader(mode, "dark" if spec.display == "lcd" else "bright", reader=reader)
+        readings = [sequence.read(str(i), f.image) for i, f in enumerate(frames)]
         truth = true_periods(frames)
         right += period_accuracy(vote(readings), truth) * len(truth)
         total += len(truth)
@@ -44,20 +45,34 @@ def _period_rate(specs: list[PanelSpec], mode: str) -> float:
 
 
 @pytest.mark.slow
-def test_static_camera_reads_at_least_99_percent_of_periods():
+@pytest.mark.parametrize("reader", READERS)
+def test_static_camera_reads_at_least_99_percent_of_periods(reader):
     """Landed: LED with refresh flicker (a fifth of the lit segments dark per frame) and LCD."""
     specs = [PanelSpec(seed=s, motion="static", periods=10, frames_per_period=12, blank_segments=0.2)
              for s in (101, 102, 103)]
     specs += [PanelSpec(seed=104, motion="static", display="lcd", periods=10, frames_per_period=12)]
-    assert _period_rate(specs, "static") >= 0.99
+    assert _period_rate(specs, "static", reader) >= 0.99
 
 
 @pytest.mark.slow
-def test_hovering_camera_reads_at_least_95_percent_of_periods():
+@pytest.mark.parametrize("reader", READERS)
+def test_hovering_camera_reads_at_least_95_percent_of_periods(reader):
     """Hovering: drift, rolling-shutter wobble and motion blur, LED and LCD."""
     specs = [PanelSpec(seed=s, motion="moving", periods=10, frames_per_period=12) for s in (201, 202, 203)]
     specs += [PanelSpec(seed=204, motion="moving", display="lcd", periods=10, frames_per_period=12)]
-    assert _period_rate(specs, "moving") >= 0.95
+    assert _period_rate(specs, "moving", reader) >= 0.95
+
+
+@pytest.mark.slow
+def test_readings_of_four_frames_are_read_by_the_learnt_recogniser():
+    """Readings that last 4 frames, on panels of 1 digit and of 4 (leading blanks, a decimal
+    point), LED (landed: with refresh flicker) and LCD, landed and hovering: 90 % of periods."""
+    specs = [PanelSpec(seed=400 + k, display=display, motion=motion, digits=digits, decimal_point=digits > 1,
+                       periods=10, frames_per_period=4,
+                       blank_segments=0.2 if display == "led" and motion == "static" else 0.0)
+             for k, (display, motion, digits) in enumerate(itertools.product(("led", "lcd"), ("static", "moving"), (1, 4)))]
+    rate = sum(_period_rate([s], s.motion) for s in specs) / len(specs)
+    assert rate >= 0.9
 
 
 def test_digits_command_writes_json_lines_for_frames_then_periods(tmp_path):

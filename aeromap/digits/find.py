@@ -3,8 +3,9 @@
 Rows of digit-shaped strokes are proposed classically (:mod:`aeromap.digits.image`: top-hat
 strokes of either polarity at three stroke scales, grouped into glyphs and rows of glyphs), and
 so are the box-shaped windows a display's face makes; every proposal, the rows with a margin, is
-read by the learnt recogniser (:mod:`aeromap.digits.recognise`), and the most confident reading
-wins, once the readings of parts of a longer reading are left out. The recogniser is the judge,
+read by the learnt recogniser (:mod:`aeromap.digits.recognise`), and the longest sure reading
+wins (the most confident if none is sure), once the readings of parts of a longer reading are
+left out. The recogniser is the judge,
 so a row of label letters or a grille that the grouping took for digits loses to the display's
 digits (it was trained on rows that read nothing, too).
 
@@ -78,9 +79,10 @@ def _iou(a: Box, b: Box) -> float:
 
 
 def read_photo(image: np.ndarray) -> PhotoReading:
-    """The reading of the display in a photo ((H, W, 3) BGR or (H, W) gray uint8): the most
-    confident reading of the whole image and every proposal in it, once each reading that is part
-    of a longer one is left out (a proposal of a few of a display's digits, inside a proposal that
+    """The reading of the display in a photo ((H, W, 3) BGR or (H, W) gray uint8): of the whole
+    image's reading and every proposal's, the one with the most digits among those read at least
+    ``SURE_ENOUGH`` (else the most confident), once each reading that is part of a longer one is
+    left out (a proposal of a few of a display's digits, inside a proposal that
     reads them all at least ``SURE_ENOUGH``)."""
     gray = to_gray(image)
     boxes = _distinct([Box(0, 0, gray.shape[1], gray.shape[0]), *panels(gray), *proposals(gray)])
@@ -88,7 +90,11 @@ def read_photo(image: np.ndarray) -> PhotoReading:
     whole = [(b, r) for b, r in zip(boxes, readings) if r.text and not _part_of_longer(b, r, boxes, readings)]
     if not whole:
         return PhotoReading("", 0.0, None)
-    box, best = max(whole, key=lambda br: br[1].confidence)
+    sure = [(b, r) for b, r in whole if r.confidence >= SURE_ENOUGH]
+    if sure:              # a display's reading is its longest sure row: its parts are sure, too
+        box, best = max(sure, key=lambda br: (len(br[1].text.replace(".", "")), br[1].confidence))
+    else:
+        box, best = max(whole, key=lambda br: br[1].confidence)
     return PhotoReading(best.text, best.confidence, box)
 
 

@@ -66,14 +66,31 @@ def normalise(batch: np.ndarray) -> np.ndarray:
 
 def best_path(log_probs: np.ndarray, width: int | None = None) -> RowReading:
     """Decode (T, classes) log probabilities: the most likely class per column, repeats merged,
-    blanks dropped. Confidence: the product of the columns' top probabilities (columns of padding
-    beyond ``width`` input pixels left out); 0 when nothing is read."""
+    blanks dropped (columns of padding beyond ``width`` input pixels left out). Confidence: the
+    probability of that text summed over all its alignments (:func:`text_log_probability`);
+    0 when nothing is read."""
     if width is not None:
         log_probs = log_probs[: max(1, -(-width // STRIDE))]
     best = log_probs.argmax(axis=1)
     keep = (best != 0) & np.r_[True, best[1:] != best[:-1]]
     text = "".join(CHARS[k - 1] for k in best[keep])
-    return RowReading(text, float(np.exp(log_probs.max(axis=1).sum())) if text else 0.0)
+    return RowReading(text, float(np.exp(text_log_probability(log_probs, text))) if text else 0.0)
+
+
+def text_log_probability(log_probs: np.ndarray, text: str) -> float:
+    """log P(text) under CTC for (T, classes) column log probabilities: the forward recursion
+    over the text's labels interleaved with blanks."""
+    labels = np.zeros(2 * len(text) + 1, int)
+    labels[1::2] = [CHARS.index(c) + 1 for c in text]
+    # a label may be reached from two back unless it is a blank or repeats the label before it
+    skip = np.r_[False, False, (labels[2:] != 0) & (labels[2:] != labels[:-2])]
+    alpha = np.full(len(labels), -np.inf)
+    alpha[:2] = log_probs[0, labels[:2]]
+    for column in log_probs[1:]:
+        stay, step = alpha, np.r_[-np.inf, alpha[:-1]]
+        jump = np.where(skip, np.r_[-np.inf, -np.inf, alpha[:-2]], -np.inf)
+        alpha = np.logaddexp(np.logaddexp(stay, step), jump) + column[labels]
+    return float(np.logaddexp(alpha[-1], alpha[-2]) if len(labels) > 1 else alpha[-1])
 
 
 @lru_cache(maxsize=1)

@@ -10,7 +10,7 @@ sample draws its own look from wide ranges, so that no single display style is l
 * displays: LCD (dark ink on a light, tinted face, or inverted) and LED (red, green, amber, blue,
   white, with a glow), unlit segments faintly visible, uneven backlight;
 * the scene around: bezels and frame edges cut by the crop, labels (``kWh``, ``TOTAL`` …),
-  glare, shadows, perspective and rotation, loose or tight crops (cutting into the glyphs), and
+  glare, shadows, dust and scratches, perspective and rotation, loose or tight crops (cutting into the glyphs), and
   crops stretched or squeezed (a crop resized to a fixed size);
 * the camera: low resolution, blur, noise, colour balance and JPEG artefacts;
 * and rows that read nothing (:data:`NOTHING`): a display that is off, window frames, rings,
@@ -105,7 +105,8 @@ class _Cell:
     x: float              # left edge of the glyph's bottom (digit heights)
     scale: float          # glyph height (1, or smaller for a meter's trailing digit)
     char: str             # digit shown, ' ' blank
-    point: bool           # decimal point after it lit
+    point: bool           # a decimal point after it (in the text)
+    point_shown: bool = True   # ... and lit (a meter's small tenths digit often has none)
 
 
 def _reading(rng: np.random.Generator, g: _Glyphs) -> list[_Cell]:
@@ -123,10 +124,11 @@ def _reading(rng: np.random.Generator, g: _Glyphs) -> list[_Cell]:
     if point == n - 1:
         point = -1
     small = point == n - 2 and rng.random() < 0.5
+    point_shown = not small or rng.random() < 0.5
     cells, x = [], 0.0
     for i, c in enumerate(chars):
         scale = rng.uniform(0.5, 0.8) if small and i == n - 1 else 1.0
-        cells.append(_Cell(x, scale, c, i == point))
+        cells.append(_Cell(x, scale, c, i == point, point_shown))
         x += (g.aspect + g.spacing) * scale + (g.spacing * rng.uniform(0, 2) if i == point else 0)
     return cells
 
@@ -140,7 +142,7 @@ def _polygons(cells: list[_Cell], g: _Glyphs, lit: bool) -> list[np.ndarray]:
     unit = _unit(g)
     out = []
     for c in cells:
-        on = set(g.shapes.get(c.char, "")) | ({"dp"} if c.point else set())
+        on = set(g.shapes.get(c.char, "")) | ({"dp"} if c.point and c.point_shown else set())
         for name, poly in zip(list("abcdefg") + ["dp"], unit):
             if (name in on) == lit:
                 p = poly * c.scale + (c.x, 1 - c.scale)
@@ -175,7 +177,7 @@ def _colours(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float, f
         face = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0].astype(float)
     else:
         face = np.clip(rng.uniform(130, 250) * rng.uniform(0.6, 1.0, 3), 60, 255)
-    faint = rng.uniform(0.05, 0.6) if rng.random() < 0.8 else rng.uniform(0.6, 0.8)
+    faint = rng.uniform(0.05, 0.6) if rng.random() < 0.7 else rng.uniform(0.6, 0.85)
     ink = face * faint if rng.random() < 0.85 else rng.uniform(0, 0.5 * face.mean(), 3)
     if kind == "lcd_inverted":
         face, ink = ink * rng.uniform(0.3, 1.0), face
@@ -259,6 +261,21 @@ def _glare(rng: np.random.Generator, img: np.ndarray) -> None:
     cx, cy, r = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.2, 1.0) * h
     spot = np.exp(-((xx - cx) ** 2 / (r * rng.uniform(1, 4)) ** 2 + (yy - cy) ** 2 / r ** 2))
     img += (rng.uniform(40, 200) * spot)[..., None]
+
+
+def _specks(rng: np.random.Generator, img: np.ndarray) -> None:
+    """Dust, bright reflections and scratches on the display's window."""
+    h, w = img.shape[:2]
+    mask = np.zeros((h, w), np.uint8)
+    for _ in range(int(rng.integers(1, 8))):
+        x, y = int(rng.uniform(0, w)), int(rng.uniform(0, h))
+        if rng.random() < 0.6:
+            cv2.circle(mask, (x, y), max(1, int(rng.uniform(0.02, 0.12) * h)), 255, -1, cv2.LINE_AA)
+        else:
+            end = (int(x + rng.normal(0, 0.5) * w), int(y + rng.normal(0, 0.5) * h))
+            cv2.line(mask, (x, y), end, 255, max(1, int(rng.uniform(0.005, 0.02) * h)), cv2.LINE_AA)
+    alpha = cv2.GaussianBlur(mask, (0, 0), rng.uniform(0.5, 2.0))[..., None].astype(np.float32) / 255
+    img[:] = img * (1 - alpha) + rng.uniform(150, 255) * alpha
 
 
 def _shadow(rng: np.random.Generator, img: np.ndarray) -> None:
@@ -345,6 +362,8 @@ def render_row(rng: np.random.Generator) -> Row:
         _glare(rng, img)
     if rng.random() < 0.25:
         _shadow(rng, img)
+    if rng.random() < 0.2:
+        _specks(rng, img)
     corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[2], box[3]], [box[0], box[3]]], float)
     if rng.random() < 0.7:
         img, corners = _warp(rng, img, corners)

@@ -6,10 +6,13 @@ own frame, where the digits stay put: landed (``static``, the first corners kept
 (``moving``, the corners followed frame by frame through drift and rolling-shutter wobble). There
 the frames since the reading last changed (at most the last three) are integrated (the
 brightest value per pixel, ink made bright), so that segments
-dark in one frame (LED multiplexing, flicker) are lit; once the integral of all frames shows an
-'8' in every digit cell, the layout is learnt once and each frame is read by templates
+dark in one frame (LED multiplexing, flicker) are lit, and the integrated face is read by the
+learnt recogniser (:mod:`aeromap.digits.recognise`; blanks, points and any number of digits
+need no layout). With ``reader="rules"``, once the integral of all frames shows an '8' in every
+digit cell, the layout is learnt once and each frame is read by templates
 (:mod:`aeromap.digits.static`); until then the integrated frames are read on their own
-(:func:`aeromap.digits.read_image`).
+(:func:`aeromap.digits.read_image`). Without a face, the learnt reader finds the display in the
+whole frame (:func:`aeromap.digits.find.read_photo`).
 
 The per-frame readings are then smoothed by a sliding majority vote and cut into *periods*: runs
 of frames showing one reading. Frame indices count from 0 in input order.
@@ -27,7 +30,9 @@ import cv2
 import numpy as np
 
 from aeromap.digits.face import face_homography, face_size, find_faces, rectify
+from aeromap.digits.find import read_photo
 from aeromap.digits.image import Reading, read_image
+from aeromap.digits.recognise import read_row
 from aeromap.digits.static import PanelModel, fit_panel, read_panel
 from aeromap.errors import InputError
 
@@ -135,13 +140,14 @@ class SequenceReader:
 
     With a face found (:mod:`aeromap.digits.face`), each frame is rectified into the face frame,
     where the display stays put whether the camera is still or hovering; the last frames are
-    integrated there (segments dark in one frame are lit in another) and read
-    (:func:`aeromap.digits.read_image`) until the integral of all frames shows an '8' in every
-    cell; from then on each cell is read through that layout (:mod:`aeromap.digits.static`).
+    integrated there (segments dark in one frame are lit in another) and read by the learnt
+    recogniser (``reader="learnt"``), or by the rules (:func:`aeromap.digits.read_image`) until
+    the integral of all frames shows an '8' in every cell and from then on each cell through
+    that layout (:mod:`aeromap.digits.static`).
 
-    ``mode`` "static" (landed) keeps the face's first corners and reads cells by templates;
-    "moving" (hovering) follows the corners frame by frame and reads cells by their skeleton
-    (:mod:`aeromap.digits.skeleton`); "auto" is static until the face moves by more than 2 % of
+    ``mode`` "static" (landed) keeps the face's first corners (the rules read cells by templates);
+    "moving" (hovering) follows the corners frame by frame (the rules read cells by their skeleton,
+    :mod:`aeromap.digits.skeleton`); "auto" is static until the face moves by more than 2 % of
     the frame. Without a face (a crop of a display, no panel around it), frames are read whole.
     ``polarity`` as in :func:`aeromap.digits.read_image`, and the face is sought only when it
     is known; ``color``: an LED colour of :data:`HUES`, "any" or "auto": LED segments (bright
@@ -149,10 +155,14 @@ class SequenceReader:
     the grey levels.
     """
 
-    def __init__(self, mode: str = "auto", polarity: str = "auto", color: str = "auto", integrate: int = 3):
+    def __init__(self, mode: str = "auto", polarity: str = "auto", color: str = "auto", integrate: int = 3,
+                 reader: str = "learnt"):
         if color not in {"auto", "any", *HUES}:
             raise InputError(f"colour {color!r}: choose auto, any or one of {', '.join(HUES)}")
+        if reader not in READERS:
+            raise InputError(f"reader {reader!r}: choose {' or '.join(READERS)}")
         self.mode = mode
+        self.learnt = reader == "learnt"
         self.polarity = "bright" if color != "auto" else polarity
         self.color = "any" if color == "auto" and polarity == "bright" else color
         self._recent: deque[np.ndarray] = deque(maxlen=integrate)
@@ -185,7 +195,11 @@ class SequenceReader:
             # a named colour darkens the wall as much as the face: the face is sought by value
             track = color_likeness(frame, "any") if self.color not in ("auto", "any") else image
             text, confidence, quad = self._read_face(image, track)
-        if not text:
+        if not text and self.learnt:
+            found = read_photo(frame)
+            text, confidence = found.text, found.confidence
+            quad = None if found.box is None else _corners(found.box)
+        elif not text:
             reading = read_image(image, self._reader_polarity)
             if reading.valid:
                 text, confidence, quad = reading.text, reading.confidence, reading.quad
@@ -218,6 +232,9 @@ class SequenceReader:
         self._recent.append(face)
         recent = np.max(np.stack(self._recent), axis=0)
         self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
+        if self.learnt:
+            reading = read_row(recent)
+            return (reading.text, reading.confidence, quad) if reading.confidence >= FACE_CONFIDENCE else ("", 0.0, quad)
         learn = self._model is None and self._index % 5 == 0
         if self._model is not None:
             text, confidence = read_panel(self._model, recent, "skeleton" if self._moving else "templates")
@@ -266,10 +283,16 @@ class SequenceReader:
             self._reset(self._shape)
         for quad in find_faces(track):
             size = face_size(quad)
-            if read_image(rectify(image, face_homography(quad, size), size), "bright").valid:
+            if self._reads(rectify(image, face_homography(quad, size), size)):
                 self._face, self._face_size = quad, size
                 return quad
         return None
+
+    def _reads(self, face: np.ndarray) -> bool:
+        """Whether a rectified face candidate (ink bright) reads as digits."""
+        if self.learnt:
+            return read_row(face).confidence >= FACE_CONFIDENCE
+        return read_image(face, "bright").valid
 
     def _follow(self, quad: np.ndarray) -> np.ndarray:
         """The corners to use, given those found nearest the last: a still camera keeps its
@@ -291,6 +314,11 @@ class SequenceReader:
             self._model = model
 
 
+#: The readers of a display's face: the learnt recogniser (:mod:`aeromap.digits.recognise`) or
+#: the hand-tuned rules with the layout learnt per panel (:mod:`aeromap.digits.static`).
+READERS = ("learnt", "rules")
+#: The learnt recogniser's readings of a face below this confidence are not taken.
+FACE_CONFIDENCE = 0.3
 #: A reading changed when ink appears or disappears over more than this share of the ink.
 CHANGED = 0.08
 
@@ -300,12 +328,17 @@ def _solid(mask: np.ndarray) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
 
 
-def read_frames(frames: Iterable[tuple[str, np.ndarray]], mode: str = "auto",
-                polarity: str = "auto", color: str = "auto") -> Iterator[FrameReading]:
+def _corners(box) -> np.ndarray:
+    """(4, 2) TL, TR, BR, BL corners of a box (pixels)."""
+    return np.array([[box.x0, box.y0], [box.x1, box.y0], [box.x1, box.y1], [box.x0, box.y1]], float)
+
+
+def read_frames(frames: Iterable[tuple[str, np.ndarray]], mode: str = "auto", polarity: str = "auto",
+                color: str = "auto", reader: str = "learnt") -> Iterator[FrameReading]:
     """Per-frame readings of a sequence of (name, BGR frame); arguments as :class:`SequenceReader`."""
-    reader = SequenceReader(mode, polarity, color)
+    sequence = SequenceReader(mode, polarity, color, reader=reader)
     for source, frame in frames:
-        yield reader.read(source, frame)
+        yield sequence.read(source, frame)
 
 
 # --------------------------------------------------------------------------- voting
