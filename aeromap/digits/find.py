@@ -5,9 +5,8 @@ strokes of either polarity at three stroke scales, grouped into glyphs and rows 
 so are the box-shaped windows a display's face makes; every proposal, the rows with a margin, is
 read by the learnt recogniser (:mod:`aeromap.digits.recognise`), and the longest sure reading
 wins (the most confident if none is sure), once the readings of parts of a longer reading are
-left out. The recogniser is the judge,
-so a row of label letters or a grille that the grouping took for digits loses to the display's
-digits (it was trained on rows that read nothing, too).
+left out. The recogniser is the judge, so a row of label letters or a grille that the grouping
+took for digits loses to the display's digits (it was trained on rows that read nothing, too).
 
 Image frame: pixel (x, y), x right, y down; boxes as in :class:`aeromap.digits.image.Box`.
 """
@@ -82,8 +81,8 @@ def read_photo(image: np.ndarray) -> PhotoReading:
     """The reading of the display in a photo ((H, W, 3) BGR or (H, W) gray uint8): of the whole
     image's reading and every proposal's, the one with the most digits among those read at least
     ``SURE_ENOUGH`` (else the most confident), once each reading that is part of a longer one is
-    left out (a proposal of a few of a display's digits, inside a proposal that
-    reads them all at least ``SURE_ENOUGH``)."""
+    left out (a proposal of a few of a display's digits, inside a proposal that reads them all
+    at least ``SURE_ENOUGH``)."""
     gray = to_gray(image)
     boxes = _distinct([Box(0, 0, gray.shape[1], gray.shape[0]), *panels(gray), *proposals(gray)])
     readings = read_rows([image[b.y0:b.y1, b.x0:b.x1] for b in boxes])
