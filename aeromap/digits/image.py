@@ -188,6 +188,11 @@ class Box:
     def h(self) -> int:
         return self.y1 - self.y0
 
+    @property
+    def corners(self) -> np.ndarray:
+        """(4, 2) corners TL, TR, BR, BL (pixels)."""
+        return np.array([[self.x0, self.y0], [self.x1, self.y0], [self.x1, self.y1], [self.x0, self.y1]], float)
+
 
 def components(ink: np.ndarray, min_area: int) -> list[Box]:
     """Boxes of the 8-connected ink components that can be segments or glyphs: at least

@@ -10,8 +10,8 @@ sample draws its own look from wide ranges, so that no single display style is l
 * displays: LCD (dark ink on a light, tinted face, or inverted) and LED (red, green, amber, blue,
   white, with a glow), unlit segments faintly visible, uneven backlight;
 * the scene around: bezels and frame edges cut by the crop, labels (``kWh``, ``TOTAL`` …),
-  glare, shadows, dust and scratches, perspective and rotation, loose or tight crops (cutting into the glyphs), and
-  crops stretched or squeezed (a crop resized to a fixed size);
+  glare, shadows, dust and scratches, perspective and rotation, loose or tight crops (cutting
+  into the glyphs), and crops stretched or squeezed (a crop resized to a fixed size);
 * the camera: low resolution, blur, noise, colour balance and JPEG artefacts;
 * and rows that read nothing (:data:`NOTHING`): a display that is off, window frames, rings,
   bars and letters, so that what is not a reading is not read.

@@ -198,7 +198,7 @@ class SequenceReader:
         if not text and self.learnt:
             found = read_photo(frame)
             text, confidence = found.text, found.confidence
-            quad = None if found.box is None else _corners(found.box)
+            quad = None if found.box is None else found.box.corners
         elif not text:
             reading = read_image(image, self._reader_polarity)
             if reading.valid:
@@ -231,10 +231,10 @@ class SequenceReader:
         self._end_window_on_change(face)
         self._recent.append(face)
         recent = np.max(np.stack(self._recent), axis=0)
-        self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
         if self.learnt:
             reading = read_row(recent)
             return (reading.text, reading.confidence, quad) if reading.confidence >= FACE_CONFIDENCE else ("", 0.0, quad)
+        self._integral = face.copy() if self._integral is None else np.maximum(self._integral, face)
         learn = self._model is None and self._index % 5 == 0
         if self._model is not None:
             text, confidence = read_panel(self._model, recent, "skeleton" if self._moving else "templates")
@@ -326,11 +326,6 @@ CHANGED = 0.08
 def _solid(mask: np.ndarray) -> np.ndarray:
     """``mask`` without specks of noise (an opening by 3 × 3)."""
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
-
-
-def _corners(box) -> np.ndarray:
-    """(4, 2) TL, TR, BR, BL corners of a box (pixels)."""
-    return np.array([[box.x0, box.y0], [box.x1, box.y0], [box.x1, box.y1], [box.x0, box.y1]], float)
 
 
 def read_frames(frames: Iterable[tuple[str, np.ndarray]], mode: str = "auto", polarity: str = "auto",
