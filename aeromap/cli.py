@@ -16,11 +16,12 @@ from pathlib import Path
 
 import click
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from aeromap import __version__
 from aeromap.errors import AeromapError, Interrupted
+from aeromap.eta import RunClock, shares_for
 
 console = Console(stderr=True)
 
@@ -83,20 +84,27 @@ class OneLineErrors(click.Group):
 
 
 class StageProgress:
-    """Rich progress bars, one per stage, with counts and ETA: a ``(stage, done, total)`` callback."""
+    """Rich progress bars, one per stage, with counts and each stage's ETA from its own rate: a
+    ``(stage, done, total)`` callback. Given the stages' ``shares`` (:mod:`aeromap.eta`), a last
+    bar (the first) shows the whole run: its percentage and ETA."""
 
-    def __init__(self, enabled: bool = True):
+    def __init__(self, enabled: bool = True, shares: dict[str, float] | None = None):
         self.bars = Progress(TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(),
-                             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                             TimeElapsedColumn(), TextColumn("eta {task.fields[eta]}"),
                              console=console, disable=not enabled)
         self.tasks: dict[str, int] = {}
+        self.clock = RunClock(shares or {})
+        self.run = None if shares is None else self.bars.add_task("total", total=100, eta="", visible=False)
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         if not self.tasks:               # shown from the first stage on: an early error stays one line
             self.bars.start()
+        estimate = self.clock.update(stage, done, total)
         if stage not in self.tasks:
-            self.tasks[stage] = self.bars.add_task(stage, total=total)
-        self.bars.update(self.tasks[stage], completed=done, total=total)
+            self.tasks[stage] = self.bars.add_task(stage, total=total, eta="")
+        self.bars.update(self.tasks[stage], completed=done, total=total, eta=_clock(estimate.stage_eta_s))
+        if self.run is not None:
+            self.bars.update(self.run, completed=estimate.percent, eta=_clock(estimate.run_eta_s), visible=True)
 
     def __enter__(self):
         return self
@@ -104,6 +112,14 @@ class StageProgress:
     def __exit__(self, *exc):
         if self.tasks:
             self.bars.stop()
+
+
+def _clock(seconds: float | None) -> str:
+    """``h:mm:ss``, or ``-:--:--`` while unknown."""
+    if seconds is None:
+        return "-:--:--"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 class OneLineLog(logging.Handler):
@@ -206,6 +222,8 @@ def sort_command(src: Path, dest: Path, plots: Path | None, gap_s: float, move: 
 @click.option("--seed", default=0, show_default=True, help="Random seed (same seed, same survey).")
 @click.option("--lines", default=3, show_default=True, help="Flight lines.")
 @click.option("--photos-per-line", default=10, show_default=True)
+@click.option("--area", nargs=2, type=float, default=None, metavar="W H",
+              help="Cover W × H metres (east × north): as many lines and photos per line as it takes.")
 @click.option("--altitude", default=60.0, show_default=True, help="Flight height above take-off, m.")
 @click.option("--buildings", default=14, show_default=True, help="How many buildings.")
 @click.option("--building-height", nargs=2, type=float, default=(4.0, 10.0), show_default=True,
@@ -226,7 +244,8 @@ def sort_command(src: Path, dest: Path, plots: Path | None, gap_s: float, move: 
 @click.option("--changes", default=None, type=int, help="With --epoch-of: how many changes (default 5).")
 @click.pass_context
 @friendly_errors
-def simulate(ctx: click.Context, out: Path, seed: int, lines: int, photos_per_line: int, altitude: float,
+def simulate(ctx: click.Context, out: Path, seed: int, lines: int, photos_per_line: int,
+             area: tuple[float, float] | None, altitude: float,
              buildings: int, building_height: tuple[float, float], photo_size: tuple[int, int],
              gps_noise: tuple[float, float], gcps: int, no_gps: bool, sun: tuple[float, float] | None,
              vehicles: int, epoch_of: Path | None, changes: int | None) -> None:
@@ -234,6 +253,7 @@ def simulate(ctx: click.Context, out: Path, seed: int, lines: int, photos_per_li
 
     \b
     Examples:  aeromap simulate sim/ --seed 3 && aeromap map sim/images -o sim/map
+               aeromap simulate farm/ --area 1300 800 --photo-size 1200 900   (2,040 photos)
                aeromap simulate kite/ --no-gps --gcps 8 &&
                aeromap map kite/images -o kite/map --gcp kite/gcp_list.txt --checkpoints GCP02,GCP05
                aeromap simulate town/ --building-height 15 30 &&
@@ -244,7 +264,7 @@ def simulate(ctx: click.Context, out: Path, seed: int, lines: int, photos_per_li
     from aeromap.errors import InputError
 
     if epoch_of is not None:
-        fixed = [f"--{name.replace('_', '-')}" for name in ("lines", "photos_per_line", "altitude", "buildings",
+        fixed = [f"--{name.replace('_', '-')}" for name in ("lines", "photos_per_line", "area", "altitude", "buildings",
                                                             "building_height", "photo_size", "gps_noise", "gcps",
                                                             "no_gps", "vehicles")
                  if ctx.get_parameter_source(name) is not click.core.ParameterSource.DEFAULT]
@@ -255,13 +275,17 @@ def simulate(ctx: click.Context, out: Path, seed: int, lines: int, photos_per_li
         return
     if changes is not None:
         raise InputError("--changes: only with --epoch-of DIR (the survey to change)")
-    from aeromap.simulate import SurveySpec
+    from aeromap.simulate import SurveySpec, covering
     from aeromap.simulate import simulate as run
 
+    if area is not None and any(ctx.get_parameter_source(name) is not click.core.ParameterSource.DEFAULT
+                                for name in ("lines", "photos_per_line")):
+        raise InputError("--area: or --lines and --photos-per-line, not both")
     spec = SurveySpec(seed=seed, lines=lines, photos_per_line=photos_per_line, altitude=altitude,
                       buildings=buildings, building_height=building_height, image_width=photo_size[0],
                       image_height=photo_size[1], gps_sigma=gps_noise[0], gps_sigma_v=gps_noise[1], gcps=gcps,
                       gps_tags=not no_gps, sun=sun, vehicles=vehicles)
+    spec = covering(spec, *area) if area is not None else spec
     with StageProgress() as bars:
         summary = run(out, spec, progress=lambda i, n: bars("render", i, n))
     click.echo(f"{summary['photos']} photos in {out / 'images'}, truth in {out / 'truth'}")
@@ -365,7 +389,8 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, wr
                        ground_height=ground_height, takeoff_height=takeoff_height, cameras=cameras, resume=resume,
                        gcp=gcp, checkpoints=chosen, gcp_accuracy=gcp_accuracy, geo=geo,
                        sfm=SfmConfig(flight_height=flight_height), scheduler=scheduler, workers=workers)
-    with StageProgress(not quiet) as bars:
+    shares = shares_for("full+dsm" if write_dsm else config.mode.value, zipped=False)
+    with StageProgress(not quiet, shares) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)
 

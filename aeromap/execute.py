@@ -314,6 +314,25 @@ class DaskExecutor(Executor):
             self._cluster.close()
 
 
+class _Sized:
+    """An iterator with a length: see :func:`sized`."""
+
+    def __init__(self, items: Iterable, length: int):
+        self._items, self._length = iter(items), length
+
+    def __iter__(self) -> Iterator:
+        return self._items
+
+    def __len__(self) -> int:
+        return self._length
+
+
+def sized(items: Iterable[T], length: int) -> Iterable[T]:
+    """``items`` (a generator, say) with a known ``length``, so that :meth:`Executor.map` takes
+    each only as it submits it (instead of reading them all first to count them)."""
+    return _Sized(items, length)
+
+
 def _count(workers: int) -> str:
     return f"{workers} worker{'s' if workers != 1 else ''}"
 

@@ -16,9 +16,12 @@ tags' value unless ``refine_focal`` is asked for. The orthophoto does not depend
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import shutil
-from collections.abc import Callable, Iterable
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -28,7 +31,7 @@ import pycolmap
 
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import InputError, ReconstructionError
-from aeromap.execute import SerialExecutor
+from aeromap.execute import SerialExecutor, sized
 from aeromap.frame import Frame, footprint
 from aeromap.georef import Control, adjustment_options, every_photo, georeference, level_block
 from aeromap.steps import StepTimes
@@ -306,7 +309,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
             _extract(db, frames, ids, config, executor, tick("features"))
         with steps("matching"):
             pairs = _pairs(db, frames, tagged, ids, config, ground)
-            matched = _match(db, frames, pairs, workdir, tick("matching"))
+            matched = _match(db, frames, ids, pairs, executor, tick("matching"))
         gps = db.pose_priors()
     finally:
         db.close()
@@ -387,22 +390,91 @@ def _extract_task(args: tuple) -> Features:
     return extract_features(*args)
 
 
-def _match(db: Database, frames: list[Frame], pairs: list[tuple[int, int]], workdir: Path,
+#: Photo pairs matched per task: each task carries its photos' features to the worker.
+PAIRS_PER_TASK = 32
+
+
+@dataclass(frozen=True)
+class MatchTask:
+    """A batch of photo pairs to match and verify: ``pairs`` of image ids, and for each image id
+    its name, camera, keypoints (N, 4) float32 and descriptors (N, 128) uint8, as in the database."""
+
+    pairs: list[tuple[int, int]]
+    images: dict[int, tuple[str, pycolmap.Camera, np.ndarray, np.ndarray]]
+    threads: int = 1
+
+
+def _match(db: Database, frames: list[Frame], ids: dict[str, int], pairs: list[tuple[int, int]], executor,
            progress: Progress) -> dict[int, int]:
-    """Match and verify the pairs (once); returns ``{image id: verified pairs}``."""
-    done = workdir / "matched"
-    if not done.exists():
-        pairs_file = workdir / "pairs.txt"
-        pairs_file.write_text("".join(f"{frames[i].name} {frames[j].name}\n" for i, j in pairs))
+    """Match and verify the ``pairs`` (indices into ``frames``; ``ids`` their image ids by name)
+    not matched yet, a batch per task through ``executor``, each batch written as it arrives (a
+    stopped run goes on from there); returns ``{image id: verified pairs}``."""
+    todo = [(ids[frames[i].name], ids[frames[j].name]) for i, j in pairs]
+    todo = [(a, b) for a, b in todo if not db.db.exists_two_view_geometry(a, b)]
+    executor = executor or SerialExecutor()
+    threads = max(1, (os.cpu_count() or 1) // max(executor.workers, 1))
+    batches = [todo[k:k + PAIRS_PER_TASK] for k in range(0, len(todo), PAIRS_PER_TASK)]
+    tasks = (MatchTask(batch, {i: _image_data(db, i) for i in sorted({i for pair in batch for i in pair})}, threads)
+             for batch in batches)
+    done = len(pairs) - len(todo)
+    progress(done, len(pairs))
+    for results in executor.map(match_batch, sized(tasks, len(batches))):
+        for a, b, matches, geometry in results:
+            db.db.write_matches(a, b, matches)
+            db.db.write_two_view_geometry(a, b, geometry)
+        done += len(results)
+        progress(done, len(pairs))
+    return db.verified_pairs()
+
+
+@contextlib.contextmanager
+def _colmap_log_level(level: int) -> Iterator[None]:
+    """COLMAP's log level set for a while (its per-batch chatter is not the user's)."""
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = level
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
+def _image_data(db: Database, image_id: int) -> tuple[str, pycolmap.Camera, np.ndarray, np.ndarray]:
+    image = db.db.read_image(image_id)
+    return (image.name, db.db.read_camera(image.camera_id), db.db.read_keypoints(image_id),
+            db.db.read_descriptors(image_id).data)
+
+
+def match_batch(task: MatchTask) -> list[tuple[int, int, np.ndarray, pycolmap.TwoViewGeometry]]:
+    """COLMAP's matching (ratio test, cross check) and geometric verification (RANSAC, seeded) of
+    the task's pairs, in a database of their own in a temporary folder (a top-level function, so
+    that it runs in worker processes): ``(id1, id2, matches (M, 2), two-view geometry)`` per pair."""
+    quiet = max(pycolmap.logging.minloglevel, pycolmap.logging.Level.WARNING.value)
+    with tempfile.TemporaryDirectory(prefix="aeromap-match-") as tmp, _colmap_log_level(quiet):
+        path = Path(tmp) / "batch.db"
+        db = pycolmap.Database.open(str(path))
+        for image_id, (name, camera, keypoints, descriptors) in task.images.items():
+            if not db.exists_camera(camera.camera_id):
+                db.write_camera(camera, use_camera_id=True)
+            db.write_image(pycolmap.Image(name=name, camera_id=camera.camera_id, image_id=image_id),
+                           use_image_id=True)
+            db.write_keypoints(image_id, keypoints)
+            db.write_descriptors(image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, descriptors))
         db.close()
+        pairs_file = Path(tmp) / "pairs.txt"
+        pairs_file.write_text("".join(f"{task.images[a][0]} {task.images[b][0]}\n" for a, b in task.pairs))
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = task.threads
         verification = pycolmap.TwoViewGeometryOptions()
         verification.ransac.random_seed = RANDOM_SEED
-        pycolmap.match_image_pairs(str(db.path), pairing_options=pycolmap.ImportedPairingOptions(
+        pycolmap.match_image_pairs(str(path), matching_options=matching, pairing_options=pycolmap.ImportedPairingOptions(
             match_list_path=str(pairs_file)), verification_options=verification)
-        db.db = pycolmap.Database.open(str(db.path))
-        done.touch()
-    progress(len(pairs), len(pairs))
-    return db.verified_pairs()
+        db = pycolmap.Database.open(str(path))
+        try:
+            return [(a, b, db.read_matches(a, b) if db.exists_matches(a, b) else np.zeros((0, 2), np.uint32),
+                     db.read_two_view_geometry(a, b) if db.exists_two_view_geometry(a, b) else pycolmap.TwoViewGeometry())
+                    for a, b in task.pairs]
+        finally:
+            db.close()
 
 
 def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress,

@@ -119,8 +119,8 @@ class SurveySpec:
 
 #: DSM cells per block of the ray-caster's max-height grid.
 COARSE_BLOCK = 8
-#: Largest true orthophoto (texture pixels) a simulation draws: ≈ 1.2 GB of RGB.
-MAX_SCENE_PIXELS = 400_000_000
+#: Largest true orthophoto (texture pixels) a simulation draws: ≈ 3.6 GB of RGB.
+MAX_SCENE_PIXELS = 1_200_000_000
 
 
 @dataclass(frozen=True)
@@ -152,9 +152,22 @@ class Scene:
 
 def _smooth_noise(shape: tuple[int, int], cell: float, rng: np.random.Generator) -> np.ndarray:
     """Value noise in [−1, 1] varying over ``cell`` pixels, (rows, cols) float32."""
+    return _noise_rows(_noise_knots(shape, cell, rng), shape, slice(0, shape[0]))
+
+
+def _noise_knots(shape: tuple[int, int], cell: float, rng: np.random.Generator) -> np.ndarray:
+    """The random knots of :func:`_smooth_noise` over a (rows, cols) raster, float32."""
     small = (max(2, int(shape[0] / cell) + 2), max(2, int(shape[1] / cell) + 2))
-    coarse = rng.uniform(-1, 1, small).astype(np.float32)
-    return cv2.resize(coarse, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    return rng.uniform(-1, 1, small).astype(np.float32)
+
+
+def _noise_rows(knots: np.ndarray, shape: tuple[int, int], rows: slice) -> np.ndarray:
+    """``rows`` of the (rows, cols) noise that ``knots`` span, float32: the knots stretched
+    bicubically over the whole raster (as one resize would), so strips join seamlessly."""
+    sy, sx = knots.shape[0] / shape[0], knots.shape[1] / shape[1]
+    to_knots = np.float32([[sx, 0, 0.5 * sx - 0.5], [0, sy, (rows.start + 0.5) * sy - 0.5]])
+    return cv2.warpAffine(knots, to_knots, (shape[1], rows.stop - rows.start),
+                          flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _terrain(e: np.ndarray, n: np.ndarray, spec: SurveySpec, rng: np.random.Generator) -> np.ndarray:
@@ -413,10 +426,14 @@ def field_labels(layout: Layout) -> np.ndarray:
     rows, cols = grid.shape
     e, n = grid.centres()
     step = 8
-    ce, cn = np.meshgrid(e.astype(np.float32)[::step], n.astype(np.float32)[::step])
     seeds = layout.fields.seeds
-    d2 = (ce[..., None] - seeds[:, 0]) ** 2 + (cn[..., None] - seeds[:, 1]) ** 2
-    return cv2.resize(np.argmin(d2, axis=-1).astype(np.uint8), (cols, rows), interpolation=cv2.INTER_NEAREST)
+    coarse_e, coarse_n = e.astype(np.float32)[::step], n.astype(np.float32)[::step]
+    coarse = np.empty((len(coarse_n), len(coarse_e)), np.uint8)
+    for r0 in range(0, len(coarse_n), STRIP_ROWS):       # nearest seed, a strip at a time
+        ce, cn = np.meshgrid(coarse_e, coarse_n[r0:r0 + STRIP_ROWS])
+        d2 = (ce[..., None] - seeds[:, 0]) ** 2 + (cn[..., None] - seeds[:, 1]) ** 2
+        coarse[r0:r0 + STRIP_ROWS] = np.argmin(d2, axis=-1)
+    return cv2.resize(coarse, (cols, rows), interpolation=cv2.INTER_NEAREST)
 
 
 def road_mask(layout: Layout) -> np.ndarray:
@@ -426,40 +443,57 @@ def road_mask(layout: Layout) -> np.ndarray:
     return np.any([_line_distance(ee, nn, road) < road[3] / 2 for road in layout.roads], axis=0)
 
 
+#: Texture rows drawn at a time (bounds the memory of a large scene's drawing).
+STRIP_ROWS = 256
+
+
 def _texture(layout: Layout) -> np.ndarray:
-    """The true orthophoto of ``layout``, (rows, cols, 3) uint8 on its texture grid."""
+    """The true orthophoto of ``layout``, (rows, cols, 3) uint8 on its texture grid, drawn strip
+    by strip: fields, noise and roads, then the objects painted window by window."""
     grid = layout.texture_grid
-    rows, cols = grid.shape
-    e, n = grid.centres()
-    ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32))
+    shape = grid.shape
     rng = np.random.default_rng()
     rng.bit_generator.state = layout.noise
-    # fields: Voronoi cells, each with a colour and crop rows
+    shading = [(_noise_knots(shape, cell, rng), amp) for cell, amp in [(2, 0.10), (12, 0.10), (60, 0.12), (400, 0.15)]]
+    asphalt = [_noise_knots(shape, 3, rng) for _ in layout.roads]
     label = field_labels(layout)
+    e, n = grid.centres()
+    out = np.empty((*shape, 3), np.uint8)
+    for r0 in range(0, shape[0], STRIP_ROWS):
+        rows = slice(r0, min(r0 + STRIP_ROWS, shape[0]))
+        ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32)[rows])
+        out[rows] = _ground_rows(layout, label[rows], ee, nn, shading, asphalt, shape, rows)
+    for box in layout.buildings:          # the painters' colours stay within 0…255
+        _paint_roof(out, grid, box)
+    for car in layout.vehicles:
+        _paint_car(out, grid, car)
+    for tree in layout.trees:
+        _paint_crown(out, grid, tree, layout.seed)
+    return out
+
+
+def _ground_rows(layout: Layout, label: np.ndarray, ee: np.ndarray, nn: np.ndarray, shading: list, asphalt: list,
+                 shape: tuple[int, int], rows: slice) -> np.ndarray:
+    """``rows`` of the ground without objects, (len(rows), cols, 3) uint8: field colours and crop
+    rows by ``label``, the ``shading`` noise (knots, amplitude), the roads with their ``asphalt``
+    noise knots; ``ee``, ``nn`` the pixels' world coordinates."""
     fields = layout.fields
     colour, angle, period = fields.colour[label], fields.angle[label], fields.period[label]
     rows_pattern = np.sin(np.float32(2 * np.pi) * (ee * np.cos(angle) + nn * np.sin(angle)) / period)
     img = colour * (1 + 0.12 * rows_pattern[..., None])
-    for cell, amp in [(2, 0.10), (12, 0.10), (60, 0.12), (400, 0.15)]:
-        img *= 1 + amp * _smooth_noise((rows, cols), cell, rng)[..., None]
-    for road in layout.roads:
+    for knots, amp in shading:
+        img *= 1 + amp * _noise_rows(knots, shape, rows)[..., None]
+    for road, knots in zip(layout.roads, asphalt):
         dist = _line_distance(ee, nn, road)
         along = (ee - road[0]) * np.cos(road[2]) + (nn - road[1]) * np.sin(road[2])
-        asphalt = 75 + 10 * _smooth_noise((rows, cols), 3, rng)
-        img[dist < road[3] / 2] = asphalt[dist < road[3] / 2, None]
-        dash = (dist < 0.08) & ((along % 6.0) < 3.0)
-        img[dash] = 230
-    for box in layout.buildings:
-        _paint_roof(img, grid, box)
-    for car in layout.vehicles:
-        _paint_car(img, grid, car)
-    for tree in layout.trees:
-        _paint_crown(img, grid, tree, layout.seed)
+        paved = dist < road[3] / 2
+        img[paved] = (75 + 10 * _noise_rows(knots, shape, rows))[paved, None]
+        img[(dist < 0.08) & ((along % 6.0) < 3.0)] = 230
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def _paint_roof(img: np.ndarray, grid: Grid, box: _Box) -> None:
-    """A gabled roof (two shades, tiles, a dark rim) into ``img`` (rows, cols, 3) float32."""
+    """A gabled roof (two shades, tiles, a dark rim) into ``img`` (rows, cols, 3)."""
     win, u, v, inside = box_footprint(grid, box)
     shade = np.where(v > 0, 1.1, 0.85) * (1 + 0.05 * np.sin(2 * np.pi * u / 0.4))
     roof = np.array(box.roof, np.float32) * shade[..., None]
@@ -553,6 +587,17 @@ class Shot:
     tag_alt: float
     tag_relative_alt: float
     tag_attitude: tuple[float, float, float]
+
+
+def covering(spec: SurveySpec, width: float, height: float) -> SurveySpec:
+    """``spec`` with as many flight lines and photos per line as cover an area ``width`` (east)
+    × ``height`` (north) metres with its overlaps: the stations span the area, photos cover it."""
+    if not (0 < width < math.inf and 0 < height < math.inf):
+        raise InputError(f"area {width:g} × {height:g} m: should be two positive numbers of metres")
+    across, along = spec.footprint
+    lines = 1 + math.ceil(max(width - across, 0) / (across * (1 - spec.side_overlap)))
+    photos = 1 + math.ceil(max(height - along, 0) / (along * (1 - spec.front_overlap)))
+    return replace(spec, lines=lines, photos_per_line=photos)
 
 
 def lawnmower(spec: SurveySpec, centre_en: np.ndarray) -> np.ndarray:

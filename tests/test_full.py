@@ -2,9 +2,13 @@
 after a kill; Dask gives the local pool's result; bounded memory (real data: test_full_real.py)."""
 
 import json
+import os
 import shutil
+import signal
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,6 +175,66 @@ def test_dask_cluster_gives_the_local_pool_result(small_survey, small_full, tmp_
     report = map_small(small_survey, tmp_path, scheduler="dask", workers=2)
     assert report["photos_used"] == 8
     np.testing.assert_array_equal(read_ortho(tmp_path), read_ortho(clean))
+
+
+@pytest.fixture()
+def dask_cluster(tmp_path):
+    """A Dask scheduler and two workers (each with its nanny), started as separate commands as a
+    user would on a cluster: ``(address, client)``; stopped afterwards."""
+    from distributed import Client
+
+    file = tmp_path / "scheduler.json"
+    dask = [str(Path(sys.executable).with_name("dask"))]   # the command beside this Python
+    common = ["--scheduler-file", str(file), "--no-dashboard"]
+    procs = [subprocess.Popen([*dask, "scheduler", "--port", "0", *common], stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.time() + 60
+        while not file.exists() and time.time() < deadline:
+            time.sleep(0.1)
+        procs += [subprocess.Popen([*dask, "worker", "--nthreads", "1", "--name", name, *common],
+                                   stderr=subprocess.DEVNULL) for name in ("w1", "w2")]
+        with Client(scheduler_file=str(file), timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+            yield client.scheduler.address, client
+    finally:
+        for proc in reversed(procs):
+            proc.terminate()
+        for proc in procs:
+            proc.wait(timeout=60)
+
+
+def kill_a_busy_worker(client, task: str, proc: subprocess.Popen) -> int | None:
+    """SIGKILL the process of a worker while it runs a ``task`` (a function's name); its pid, or
+    None if the run ended first."""
+    while proc.poll() is None:
+        for address, keys in client.processing().items():
+            if any(str(key).startswith(task) for key in keys):
+                pid = client.run(os.getpid, workers=[address])[address]
+                os.kill(pid, signal.SIGKILL)
+                return pid
+        time.sleep(0.01)
+    return None
+
+
+@pytest.mark.slow
+def test_a_cluster_that_loses_workers_mid_run_gives_the_local_pool_result(small_survey, small_full, dask_cluster,
+                                                                         tmp_path):
+    """``aeromap map --scheduler tcp://…`` on a scheduler and two workers of their own; a worker
+    is killed while it extracts features, one while it matches pairs and one while it blends a
+    window: each is replaced (its nanny starts it again), its task redone, and the orthophoto is
+    the local pool's."""
+    clean, _ = small_full
+    address, client = dask_cluster
+    out = tmp_path / "cluster"
+    proc = subprocess.Popen(map_command(small_survey / "images", out, 0.1, "--scheduler", address),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    killed = [kill_a_busy_worker(client, task, proc) for task in ("_extract_task", "match_batch", "_blend_task")]
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    assert None not in killed
+    client.wait_for_workers(2, timeout=120)
+    assert not set(client.run(os.getpid).values()) & set(killed)      # all replaced
+    np.testing.assert_array_equal(read_ortho(out), read_ortho(clean))
 
 
 @pytest.mark.slow

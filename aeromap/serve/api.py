@@ -394,7 +394,7 @@ def _read_json(path: Path) -> dict:
 
 def _stage(task: Task) -> dict:
     state = _read_json(task.folder / "progress.json")
-    return {k: state[k] for k in ("stage", "done", "total", "percent", "stage_eta_s") if k in state}
+    return {k: state[k] for k in ("stage", "done", "total", "percent", "stage_eta_s", "eta_s") if k in state}
 
 
 def _output(task: Task, line: str) -> list[str]:

@@ -17,60 +17,39 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aeromap.errors import AeromapError
+from aeromap.eta import SHARES, RunClock, shares_for
 from aeromap.files import atomic_path
 
 log = logging.getLogger("aeromap.serve.job")
 
-#: Each progress stage's share of a task, by kind of task. Stages that report no counts
-#: (poses, terrain) are passed on the way to the next one.
-SHARES = {
-    "full": {"photos": 2, "features": 20, "matching": 14, "mapping": 24, "ortho": 38, "zip": 2},
-    "full+dsm": {"photos": 2, "features": 14, "matching": 10, "mapping": 18, "dsm": 25, "ortho": 29, "zip": 2},
-    "quick": {"photos": 6, "ortho": 90, "zip": 4},
-    "true": {"photos": 2, "features": 12, "matching": 9, "mapping": 16, "dsm": 28, "ortho": 31, "zip": 2},
-    "change": {"change": 95, "zip": 5},
-}
-#: The share of the ``tiles`` option's pyramid, against the rest of the task's 100.
-TILES_SHARE = 40
-
-
-def shares_for(kind: str, tiles: bool) -> dict[str, float]:
-    """The stages' shares of a task of ``kind``, with the tile pyramid before the zip if asked for."""
-    shares = dict(SHARES[kind])
-    if tiles:
-        zip_share = shares.pop("zip")
-        shares.update(tiles=TILES_SHARE, zip=zip_share)
-    return shares
-
-
 @dataclass
 class ProgressFile:
     """A ``(stage, done, total)`` callback that keeps ``progress.json`` up to date (at most twice a
-    second) and prints a line as each stage starts, every tenth of it, and as it ends."""
+    second: the stage, its counts, the task's percentage and the ETAs of :class:`RunClock`) and
+    prints a line as each stage starts, every tenth of it, and as it ends."""
 
     path: Path
     shares: dict[str, float]
-    stage: str = ""
-    began: float = 0.0
     written: float = 0.0
     tenth: int = -1
     state: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        self.clock = RunClock(self.shares)
+
     def __call__(self, stage: str, done: int, total: int) -> None:
+        if stage != self.clock.stage:
+            self.tenth = -1
+        estimate = self.clock.update(stage, done, total)
         now = time.time()
-        if stage != self.stage:
-            self.stage, self.began, self.tenth = stage, now, -1
+        self.state = {"stage": stage, "done": done, "total": total, "percent": estimate.percent,
+                      "stage_eta_s": _round(estimate.stage_eta_s), "eta_s": _round(estimate.run_eta_s), "time": now}
         fraction = done / total if total else 1.0
-        order = list(self.shares)
-        before = sum(self.shares[s] for s in order[: order.index(stage)]) if stage in self.shares else 0
-        percent = 100 * (before + self.shares.get(stage, 0) * fraction) / sum(self.shares.values())
-        rate_eta = (now - self.began) * (1 - fraction) / fraction if 0 < fraction < 1 else 0.0
-        self.state = {"stage": stage, "done": done, "total": total, "percent": round(min(percent, 100), 1),
-                      "stage_eta_s": round(rate_eta, 1), "time": now}
         tenth = int(10 * fraction)
         if tenth != self.tenth:
             self.tenth = tenth
-            print(f"[{stage}] {done}/{total}", flush=True)
+            eta = f", about {estimate.run_eta_s:.0f} s left" if estimate.run_eta_s is not None else ""
+            print(f"[{stage}] {done}/{total}{eta}", flush=True)
         if now - self.written > 0.5 or fraction >= 1:
             self.written = now
             self.write()
@@ -78,6 +57,10 @@ class ProgressFile:
     def write(self) -> None:
         with atomic_path(self.path) as tmp:
             tmp.write_text(json.dumps(self.state))
+
+
+def _round(seconds: float | None) -> float | None:
+    return None if seconds is None else round(seconds, 1)
 
 
 def run_map_task(folder: Path, job: dict) -> None:

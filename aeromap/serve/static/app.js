@@ -274,7 +274,8 @@
     if (code === 20) {
       if (!stage.stage) return 'starting';
       const eta = stage.stage_eta_s > 0 ? ' · about ' + duration(stage.stage_eta_s) + ' left in this stage' : '';
-      return stage.stage + ' ' + stage.done + ' / ' + stage.total + eta;
+      const total = stage.eta_s > 0 ? ', ' + duration(stage.eta_s) + ' in all' : '';
+      return stage.stage + ' ' + stage.done + ' / ' + stage.total + eta + total;
     }
     const report = stage.report;
     if (code !== 40 || !report) return '';
