@@ -50,6 +50,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from concurrent.futures import ProcessPoolExecutor
@@ -62,6 +63,9 @@ R = TypeVar("R")
 
 #: Seconds to wait for a Dask scheduler to answer before giving up on its address.
 CONNECT_TIMEOUT = 10.0
+
+#: Seconds the local pool's workers get to end their tasks when a run stops on an error or Ctrl-C.
+ABANDON_GRACE_S = 2.0
 
 #: Modules the process pool's fork server imports once, so that its workers inherit them.
 PRELOAD = ("numpy", "numba", "cv2", "rasterio")
@@ -135,14 +139,15 @@ class Executor(abc.ABC):
             if window:
                 self._cancel(list(window))
 
-    def close(self) -> None:
-        """Release the workers (idempotent)."""
+    def close(self, abandon: bool = False) -> None:
+        """Release the workers (idempotent). ``abandon``: stop the tasks running now rather than
+        wait for them (after an error or Ctrl-C nobody waits for their results)."""
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(abandon=exc_type is not None)
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__}: {self.describe()}>"
@@ -232,8 +237,21 @@ class ProcessExecutor(Executor):
     def _submit(self, fn, item):
         return self._pool.submit(fn, item)
 
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def close(self, abandon: bool = False) -> None:
+        if not abandon:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            return
+        # The pool has no public way to stop running tasks before Python 3.14: its processes
+        # get ABANDON_GRACE_S to finish what they run, then are killed.
+        processes = list((self._pool._processes or {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + ABANDON_GRACE_S
+        for process in processes:
+            process.join(max(0.0, deadline - time.monotonic()))
+        for process in processes:
+            if process.is_alive():
+                process.kill()
+                process.join()
 
 
 @contextlib.contextmanager
@@ -308,8 +326,8 @@ class DaskExecutor(Executor):
     def _cancel(self, futures) -> None:
         self._client.cancel(futures)
 
-    def close(self) -> None:
-        self._client.close()
+    def close(self, abandon: bool = False) -> None:
+        self._client.close()            # its tasks are released: the scheduler drops them
         if self._cluster is not None:
             self._cluster.close()
 

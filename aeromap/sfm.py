@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from scipy.spatial import cKDTree
 
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import InputError, ReconstructionError
@@ -67,6 +68,8 @@ class SfmConfig:
     max_error_px: float = 1.5       # observations farther than this from their point are outliers
     refine_focal: bool = False      # self-calibrate the focal length too (needs relief or obliques)
     flight_height: float | None = None   # photos without GPS or control: their height above the ground, m
+    partition_above: int = 150      # more photos than this are mapped in partitions, merged
+    partition_photos: int = 50      # photos per partition
 
 
 @dataclass(frozen=True)
@@ -166,13 +169,14 @@ def select_pairs(frames: list[Frame], neighbours: int, ground: float | None) -> 
     """Pairs (i < j) of each photo with its nearest GPS neighbours, kept where their footprints on
     the ground at height ``ground`` overlap (all neighbours when the ground height is unknown)."""
     centres = np.array([f.pose.C[:2] for f in frames])
-    dist = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    k = min(neighbours + 1, len(frames))
+    _, nearest = cKDTree(centres).query(centres, k=k)       # linear in the photo count, not quadratic
     boxes = [footprint(f, ground, ground) for f in frames] if ground is not None else None
     pairs = set()
-    for i in range(len(frames)):
-        for j in np.argsort(dist[i])[1:neighbours + 1]:
-            if boxes is None or _overlap(boxes[i], boxes[int(j)]):
-                pairs.add((min(i, int(j)), max(i, int(j))))
+    for i, row in enumerate(np.asarray(nearest).reshape(len(frames), k)):
+        for j in (int(j) for j in row if j != i):
+            if boxes is None or _overlap(boxes[i], boxes[j]):
+                pairs.add((min(i, j), max(i, j)))
     return sorted(pairs)
 
 
@@ -314,7 +318,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
     finally:
         db.close()
     with steps("mapping"):
-        rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"), use_priors=bool(tagged))
+        rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"), config, use_priors=bool(tagged))
     by_name = {f.name: f for f in frames}
     with steps("adjustment"):
         if control is not None:
@@ -477,28 +481,32 @@ def match_batch(task: MatchTask) -> list[tuple[int, int, np.ndarray, pycolmap.Tw
             db.close()
 
 
-def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress,
+def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress, config: SfmConfig,
          use_priors: bool = True) -> pycolmap.Reconstruction:
     """COLMAP's incremental mapper with the GPS priors (``use_priors``), intrinsics held (once;
-    kept in ``sparse/``); ``progress`` counts the photos registered."""
+    kept in ``sparse/``); ``progress`` counts the photos registered. A block of more than
+    ``config.partition_above`` photos is mapped in overlapping partitions of about
+    ``config.partition_photos``, two at a time, and merged (COLMAP's hierarchical mapper): the
+    incremental mapper's time grows faster than the photo count, the partitions' does not."""
     model = workdir / "sparse" / "model"
     if not (model / "images.bin").exists():
         shutil.rmtree(workdir / "sparse", ignore_errors=True)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.use_prior_position = use_priors
-        options.use_robust_loss_on_prior_position = True
-        options.ba_refine_focal_length = False
-        options.ba_refine_extra_params = False
-        options.extract_colors = False
-        options.num_threads = 1                       # threads draw from their own PRNGs: not reproducible
-        options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = RANDOM_SEED
-        options.ba_global_frames_ratio = options.ba_global_points_ratio = 1.4   # fewer global
-        options.ba_global_max_refinements, options.ba_local_max_refinements = 2, 1  # adjustments
-        registered = iter(range(3, photos + 1))       # the first callback follows the initial pair
+        options = _incremental_options(use_priors)
         pycolmap.set_random_seed(RANDOM_SEED)         # COLMAP's PRNG lives on from an earlier run
-        models = pycolmap.incremental_mapping(
-            str(workdir / "database.db"), str(image_dir), str(workdir / "sparse"), options,
-            next_image_callback=lambda: progress(min(next(registered, photos), photos), photos))
+        database, sparse = str(workdir / "database.db"), str(workdir / "sparse")
+        if photos > config.partition_above:
+            hierarchical = pycolmap.HierarchicalPipelineOptions()
+            hierarchical.incremental_options = options
+            hierarchical.num_workers = PARTITIONS_AT_ONCE
+            hierarchical.clustering_options.leaf_max_num_images = config.partition_photos
+            hierarchical.clustering_options.image_overlap = max(1, config.partition_photos // 5)
+            progress(0, photos)
+            models = pycolmap.hierarchical_mapping(database, str(image_dir), sparse, hierarchical)
+        else:
+            registered = iter(range(3, photos + 1))   # the first callback follows the initial pair
+            models = pycolmap.incremental_mapping(
+                database, str(image_dir), sparse, options,
+                next_image_callback=lambda: progress(min(next(registered, photos), photos), photos))
         if not models:
             raise ReconstructionError("the photos could not be tied together: no two photos share "
                                       "enough features (too little overlap or texture)")
@@ -507,6 +515,24 @@ def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress,
         best.write(str(model))
     progress(photos, photos)
     return pycolmap.Reconstruction(str(model))
+
+
+#: Partitions of a large block mapped at the same time (each on one thread).
+PARTITIONS_AT_ONCE = 2
+
+
+def _incremental_options(use_priors: bool) -> pycolmap.IncrementalPipelineOptions:
+    options = pycolmap.IncrementalPipelineOptions()
+    options.use_prior_position = use_priors
+    options.use_robust_loss_on_prior_position = True
+    options.ba_refine_focal_length = False
+    options.ba_refine_extra_params = False
+    options.extract_colors = False
+    options.num_threads = 1                           # threads draw from their own PRNGs: not reproducible
+    options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = RANDOM_SEED
+    options.ba_global_frames_ratio = options.ba_global_points_ratio = 1.4   # fewer global
+    options.ba_global_max_refinements, options.ba_local_max_refinements = 2, 1  # adjustments
+    return options
 
 
 def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dict:

@@ -7,9 +7,9 @@ then ``aeromap map IMAGES -o OUT`` (full mode, the local process pool) runs in a
 own, after waiting for a quiet machine. Per size it prints:
 
 * wall seconds per photo, and each stage's share (from ``report.json``);
-* peak memory: the RSS of the map process and all its workers summed, sampled every 50 ms;
+* peak memory: the RSS of the map process and all its workers summed, sampled every 0.5 s;
 * registered photos (of all), and the camera-centre RMSE against the truth (m);
-* throughput: photos per hour per core, scaled to 12 MP equivalents (pixels / 12e6).
+* throughput: photos per hour per core, as they are and in 12 MP equivalents (pixels / 12e6).
 
 The bars (issue 20): time per photo at the largest size ≤ 1.5 × at 100, peak memory ≤ 1.5 ×,
 every photo registered, the centre RMSE no worse than at 100; ≥ 300 12-MP photos per hour per core.
@@ -30,10 +30,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+import peers  # noqa: E402
 from peers import run_process, wait_for_quiet  # noqa: E402
 
 from aeromap.camera import load_cameras  # noqa: E402
 from aeromap.simulate import SurveySpec, simulate  # noqa: E402
+
+#: Memory is sampled every this many seconds (runs take minutes; sampling costs CPU).
+peers.SAMPLE_S = 0.5
 
 #: Flight lines × photos per line of each size.
 BLOCKS = {100: (10, 10), 500: (20, 25), 2000: (40, 50)}
@@ -74,19 +78,20 @@ def measure(root: Path, size: int, out: Path) -> dict:
     return {"size": size, "seconds": run["seconds"], "seconds_per_photo": round(run["seconds"] / size, 3),
             "peak_mb": run["peak_mb"], "registered": report["stages"]["sfm"].get("registered"),
             "centre_rmse_m": round(centre_rmse(out / "cameras.json", root / "truth" / "poses.json"), 3),
+            "photos_per_core_hour": round(size / (run["seconds"] / 3600) / cores, 1),
             "photos_12mp_per_core_hour": round(size * megapixels / 12 / (run["seconds"] / 3600) / cores, 1),
             "stages_s": stages, "sfm_steps_s": report["stages"]["sfm"].get("steps_s")}
 
 
 def print_table(results: list[dict]) -> None:
-    print("\nphotos | s/photo | peak MB | registered | centre RMSE m | 12-MP photos/h/core")
-    print("---:|---:|---:|---:|---:|---:")
+    print("\nphotos | s/photo | peak MB | registered | centre RMSE m | photos/h/core | 12-MP photos/h/core")
+    print("---:|---:|---:|---:|---:|---:|---:")
     for r in results:
         if "error" in r:
             print(f"{r['size']} | {r['error']}")
             continue
         print(f"{r['size']} | {r['seconds_per_photo']:.2f} | {r['peak_mb']:.0f} | {r['registered']}/{r['size']} | "
-              f"{r['centre_rmse_m']:.3f} | {r['photos_12mp_per_core_hour']:.0f}")
+              f"{r['centre_rmse_m']:.3f} | {r['photos_per_core_hour']:.0f} | {r['photos_12mp_per_core_hour']:.0f}")
     for r in results:
         if "error" not in r:
             print(f"{r['size']}: stages {r['stages_s']}, sfm steps {r['sfm_steps_s']}")

@@ -21,6 +21,7 @@ from aeromap.photos import scan
 from aeromap.pipeline import MapConfig, Mode, run_map
 from aeromap.poses import poses_from_tags, takeoff_height
 from aeromap.quality import bare_ground, measure_offsets
+from aeromap.sfm import SfmConfig
 from aeromap.simulate import SurveySpec
 from tests.conftest import map_command, map_in_process
 
@@ -74,6 +75,22 @@ def test_adjusted_camera_centres_are_within_0_3_m(full_map):
     rmse = float(np.sqrt(np.mean(np.sum(errors ** 2, axis=1))))
     floor = gps_datum_floor(root)
     print(f"camera centres: RMSE {rmse:.3f} m; a perfect block placed on the GPS alone: {floor:.3f} m")
+    assert rmse <= 0.3
+
+
+@pytest.mark.slow
+def test_a_block_mapped_in_partitions_registers_every_photo_as_well(rendered, tmp_path):
+    """The mapper of large blocks (overlapping partitions mapped apart and merged) on a block
+    three times the partition size: every photo, and the centres as close as the incremental
+    mapper's bar."""
+    root = rendered(SURVEY)
+    config = MapConfig(mode=Mode.FULL, resolution=0.2, sfm=SfmConfig(partition_above=30, partition_photos=20))
+    report = run_map(root / "images", tmp_path / "map", config)
+    errors = centre_errors(tmp_path / "map" / "cameras.json", root / "truth" / "poses.json")
+    rmse = float(np.sqrt(np.mean(np.sum(errors ** 2, axis=1))))
+    print(f"partitioned: camera centres RMSE {rmse:.3f} m; sfm {report['stages']['sfm']['steps_s']}")
+    assert report["stages"]["sfm"]["registered"] == SURVEY.lines * SURVEY.photos_per_line
+    assert report["reprojection_rms_px"] < 0.5
     assert rmse <= 0.3
 
 
