@@ -3,10 +3,10 @@
 A run is a sequence of stages (``photos``, ``features``, … ``ortho``), each reporting
 ``(stage, done, total)``. A stage's ETA is its own: the time it has taken per item so far, times
 the items left. The run's ETA needs the stages not started yet; they are known only by their
-usual *share* of a run (:data:`SHARES`, measured on surveys of 100 to 2,000 photos). The time per
-share point is learnt as the run goes, from the stages finished and the projection of the one
-running, so a machine twice as slow gives an ETA twice as long, and a stage that takes longer
-than its share says shows in the ETA as soon as it does.
+usual *share* of a run (:data:`SHARES`, a prior: the shares vary with the photos' size and
+count). The time per share point is learnt as the run goes, from the stages finished and the
+projection of the one running, so a machine twice as slow gives an ETA twice as long, and a
+stage that takes longer than its share says shows in the ETA as soon as it does.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ class RunClock:
         order = list(self.shares)
         before = sum(self.shares[s] for s in order[: order.index(stage)]) if stage in self.shares else 0.0
         all_shares = sum(self.shares.values())
-        percent = 100 * (before + self.shares.get(stage, 0.0) * fraction) / all_shares
+        percent = 100 * (before + self.shares.get(stage, 0.0) * fraction) / all_shares if all_shares else 100 * fraction
         return Estimate(stage, done, total, round(min(percent, 100.0), 1), stage_eta,
                         self._run_eta(stage, stage_eta, spent, order))
 

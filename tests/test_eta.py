@@ -64,3 +64,9 @@ def test_a_stage_outside_the_shares_has_its_own_eta_only():
 def test_the_command_line_has_no_zip_and_the_server_tiles_before_it():
     assert "zip" not in shares_for("full", zipped=False)
     assert list(shares_for("full", tiles=True))[-2:] == ["tiles", "zip"]
+
+
+def test_without_shares_the_stage_is_the_run():
+    *_, only = run({}, [(0, "render", 0, 4), (3, "render", 1, 4)])
+    assert only.percent == pytest.approx(25)
+    assert only.stage_eta_s == only.run_eta_s == pytest.approx(9)
