@@ -2,9 +2,12 @@
 
 Features are OpenCV SIFT found at a reduced size (their positions are stored in full-resolution
 pixels); pairs are the photos' GPS neighbours whose predicted footprints overlap; pycolmap matches
-them (ratio test, cross check, RANSAC verification) and runs its incremental mapper with the GPS
-positions as priors. A final pose-prior bundle adjustment refines the lens distortion of each
-camera model, drops outlying observations and reports reprojection RMS and GPS residuals.
+them (ratio test, cross check, RANSAC verification; in batches on the executor's workers) and
+runs its incremental mapper with the GPS positions as priors (on a large block, in overlapping
+partitions that are merged). A final pose-prior bundle adjustment refines the lens distortion of
+each camera model, drops outlying observations and reports reprojection RMS and GPS residuals.
+Features and pair batches run on the executor; every stage's work is kept in the COLMAP
+database as it arrives, so a stopped run goes on from there.
 
 Frames: COLMAP works in a local Cartesian frame, the site CRS minus ``origin`` (metres), so its
 doubles keep their precision; COLMAP's pixel centres sit at +0.5 of OpenCV's (docs/coordinates.md).
