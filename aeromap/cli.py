@@ -21,7 +21,7 @@ from rich.table import Table
 
 from aeromap import __version__
 from aeromap.errors import AeromapError, Interrupted
-from aeromap.eta import RunClock, shares_for
+from aeromap.eta import RunClock, map_kind, shares_for
 
 console = Console(stderr=True)
 
@@ -85,8 +85,8 @@ class OneLineErrors(click.Group):
 
 class StageProgress:
     """Rich progress bars, one per stage, with counts and each stage's ETA from its own rate: a
-    ``(stage, done, total)`` callback. Given the stages' ``shares`` (:mod:`aeromap.eta`), a last
-    bar (the first) shows the whole run: its percentage and ETA."""
+    ``(stage, done, total)`` callback. Given the stages' ``shares`` (:mod:`aeromap.eta`), a bar
+    above them, ``total``, shows the whole run: its percentage and ETA."""
 
     def __init__(self, enabled: bool = True, shares: dict[str, float] | None = None):
         self.bars = Progress(TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(),
@@ -389,7 +389,7 @@ def map_command(photos_dir: Path, out: Path, mode: str, resolution, dem, dsm, wr
                        ground_height=ground_height, takeoff_height=takeoff_height, cameras=cameras, resume=resume,
                        gcp=gcp, checkpoints=chosen, gcp_accuracy=gcp_accuracy, geo=geo,
                        sfm=SfmConfig(flight_height=flight_height), scheduler=scheduler, workers=workers)
-    shares = shares_for("full+dsm" if write_dsm else config.mode.value, zipped=False)
+    shares = shares_for(map_kind(config.mode.value, write_dsm), zipped=False)
     with StageProgress(not quiet, shares) as bars:
         report = run_map(photos_dir, out, config, bars)
     _summarise(report, out)

@@ -40,14 +40,16 @@ def shares_for(kind: str, tiles: bool = False, zipped: bool = True) -> dict[str,
     return shares
 
 
+def map_kind(mode: str, write_dsm: bool) -> str:
+    """The key of :data:`SHARES` for a map run in ``mode`` (``full``, ``quick``, ``true``)."""
+    return "full+dsm" if write_dsm else mode
+
+
 @dataclass(frozen=True)
 class Estimate:
     """Where a run stands: ``percent`` of it done (by the shares), seconds left in the running
     stage and in the whole run (None until the rate is known)."""
 
-    stage: str
-    done: int
-    total: int
     percent: float
     stage_eta_s: float | None
     run_eta_s: float | None
@@ -76,7 +78,7 @@ class RunClock:
         before = sum(self.shares[s] for s in order[: order.index(stage)]) if stage in self.shares else 0.0
         all_shares = sum(self.shares.values())
         percent = 100 * (before + self.shares.get(stage, 0.0) * fraction) / all_shares if all_shares else 100 * fraction
-        return Estimate(stage, done, total, round(min(percent, 100.0), 1), stage_eta,
+        return Estimate(round(min(percent, 100.0), 1), stage_eta,
                         self._run_eta(stage, stage_eta, spent, order))
 
     def _run_eta(self, stage: str, stage_eta: float | None, spent: float, order: list[str]) -> float | None:

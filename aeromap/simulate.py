@@ -150,13 +150,9 @@ class Scene:
 # ----------------------------------------------------------------------------------- scene
 
 
-def _smooth_noise(shape: tuple[int, int], cell: float, rng: np.random.Generator) -> np.ndarray:
-    """Value noise in [−1, 1] varying over ``cell`` pixels, (rows, cols) float32."""
-    return _noise_rows(_noise_knots(shape, cell, rng), shape, slice(0, shape[0]))
-
-
 def _noise_knots(shape: tuple[int, int], cell: float, rng: np.random.Generator) -> np.ndarray:
-    """The random knots of :func:`_smooth_noise` over a (rows, cols) raster, float32."""
+    """The random knots, in [−1, 1], of value noise varying over ``cell`` pixels of a (rows, cols)
+    raster (:func:`_noise_rows` draws it), float32."""
     small = (max(2, int(shape[0] / cell) + 2), max(2, int(shape[1] / cell) + 2))
     return rng.uniform(-1, 1, small).astype(np.float32)
 
@@ -457,11 +453,11 @@ def _texture(layout: Layout) -> np.ndarray:
     shading = [(_noise_knots(shape, cell, rng), amp) for cell, amp in [(2, 0.10), (12, 0.10), (60, 0.12), (400, 0.15)]]
     asphalt = [_noise_knots(shape, 3, rng) for _ in layout.roads]
     label = field_labels(layout)
-    e, n = grid.centres()
+    e, n = (c.astype(np.float32) for c in grid.centres())
     out = np.empty((*shape, 3), np.uint8)
     for r0 in range(0, shape[0], STRIP_ROWS):
         rows = slice(r0, min(r0 + STRIP_ROWS, shape[0]))
-        ee, nn = np.meshgrid(e.astype(np.float32), n.astype(np.float32)[rows])
+        ee, nn = np.meshgrid(e, n[rows])
         out[rows] = _ground_rows(layout, label[rows], ee, nn, shading, asphalt, shape, rows)
     for box in layout.buildings:          # the painters' colours stay within 0…255
         _paint_roof(out, grid, box)
@@ -591,7 +587,8 @@ class Shot:
 
 def covering(spec: SurveySpec, width: float, height: float) -> SurveySpec:
     """``spec`` with as many flight lines and photos per line as cover an area ``width`` (east)
-    × ``height`` (north) metres with its overlaps: the stations span the area, photos cover it."""
+    × ``height`` (north) metres with its overlaps: the fewest whose footprints, at the flight
+    height, reach across it."""
     if not (0 < width < math.inf and 0 < height < math.inf):
         raise InputError(f"area {width:g} × {height:g} m: should be two positive numbers of metres")
     across, along = spec.footprint

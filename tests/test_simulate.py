@@ -6,8 +6,9 @@ import rasterio
 from PIL import Image
 
 from aeromap.camera import load_cameras
+from aeromap.errors import InputError
 from aeromap.photos import scan
-from aeromap.simulate import SurveySpec, simulate
+from aeromap.simulate import SurveySpec, covering, flight_stations, simulate
 from tests.conftest import SMALL_SURVEY
 
 
@@ -47,3 +48,19 @@ def test_same_seed_same_survey(tmp_path, small_survey):
     np.testing.assert_array_equal(img_a, img_b)
     other = simulate(tmp_path / "c", SurveySpec(**{**spec.__dict__, "seed": 99}))
     assert other["takeoff_height"] != a["takeoff_height"]
+
+
+@pytest.mark.parametrize("area", [(1300.0, 800.0), (80.0, 60.0), (150.0, 300.0)])
+def test_an_area_is_covered_by_the_fewest_lines_and_photos(area):
+    spec = covering(SurveySpec(image_width=1200, image_height=900), *area)
+    across, along = spec.footprint
+    _, stations = flight_stations(spec)
+    reach = stations[:, :2].max(axis=0) - stations[:, :2].min(axis=0) + (across, along)
+    assert np.all(reach >= np.array(area) - 1e-6)                  # the footprints reach across it
+    spacing = np.array([across * (1 - spec.side_overlap), along * (1 - spec.front_overlap)])
+    assert np.all(reach - spacing < np.array(area))               # one line or photo fewer would not
+
+
+def test_an_area_must_be_positive():
+    with pytest.raises(InputError, match="area"):
+        covering(SurveySpec(), 0.0, 100.0)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aeromap.errors import AeromapError
-from aeromap.eta import SHARES, RunClock, shares_for
+from aeromap.eta import SHARES, RunClock, map_kind, shares_for
 from aeromap.files import atomic_path
 
 log = logging.getLogger("aeromap.serve.job")
@@ -72,8 +72,8 @@ def run_map_task(folder: Path, job: dict) -> None:
 
     config = map_config(job["options"], job.get("scheduler"), job.get("resume", False))
     values = option_values(job["options"])
-    kind = "full+dsm" if config.write_dsm else config.mode.value
-    progress = ProgressFile(folder / "progress.json", shares_for(kind, bool(values.get("tiles"))))
+    progress = ProgressFile(folder / "progress.json",
+                            shares_for(map_kind(config.mode.value, config.write_dsm), bool(values.get("tiles"))))
     config = with_side_files(config, folder / "gcp")
     project = folder / "map"
     report = run_map(folder / "images", project, config, progress)
