@@ -232,7 +232,7 @@ def _add_control(problem: pyceres.Problem, rec: pycolmap.Reconstruction,
     for image_id, (position, covariance) in gps.items():
         if rec.exists_image(image_id) and rec.images[image_id].has_pose:
             pose = rec.frame(rec.images[image_id].frame_id).rig_from_world.params
-            _add(problem, costs.AbsolutePosePositionPriorCost(covariance, position + offset), loss, [pose])
+            add_cost(problem, costs.AbsolutePosePositionPriorCost(covariance, position + offset), loss, [pose])
     survey = np.diag([sigma_h, sigma_h, sigma_v]) ** 2
     for mark in gcps:
         xyz = triangulate(rec, mark.clicks)
@@ -241,9 +241,9 @@ def _add_control(problem: pyceres.Problem, rec: pycolmap.Reconstruction,
         arrays.append(xyz)
         for image_id, xy in mark.clicks:
             image = rec.images[image_id]
-            _add(problem, costs.ReprojErrorCost(rec.cameras[image.camera_id].model, np.eye(2) * CLICK_SIGMA_PX ** 2, xy),
+            add_cost(problem, costs.ReprojErrorCost(rec.cameras[image.camera_id].model, np.eye(2) * CLICK_SIGMA_PX ** 2, xy),
                  None, [xyz, rec.frame(image.frame_id).rig_from_world.params, rec.cameras[image.camera_id].params])
-        _add(problem, costs.Point3DAlignmentCost(survey, mark.xyz, use_log_scale=False), None, [xyz, identity])
+        add_cost(problem, costs.Point3DAlignmentCost(survey, mark.xyz, use_log_scale=False), None, [xyz, identity])
     if len(arrays) > 1:
         problem.set_parameter_block_constant(identity)
     return arrays
@@ -257,7 +257,7 @@ def _handed_over(thing):
     return thing
 
 
-def _add(problem: pyceres.Problem, cost, loss, parameters: list[np.ndarray]) -> None:
+def add_cost(problem: pyceres.Problem, cost, loss, parameters: list[np.ndarray]) -> None:
     problem.add_residual_block(_handed_over(cost), loss, parameters)
 
 

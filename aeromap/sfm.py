@@ -5,7 +5,8 @@ pixels); pairs are the photos' GPS neighbours whose predicted footprints overlap
 them (ratio test, cross check, RANSAC verification; in batches on the executor's workers) and
 runs its incremental mapper with the GPS positions as priors (on a large block, in overlapping
 partitions that are merged). A final pose-prior bundle adjustment refines the lens distortion of
-each camera model, drops outlying observations and reports reprojection RMS and GPS residuals.
+each camera model, drops outlying observations and reports reprojection RMS and GPS residuals
+(on a large block, on a skeleton of the longest tracks and then window by window: aeromap.windows).
 Features and pair batches run on the executor; every stage's work is kept in the COLMAP
 database as it arrives, so a stopped run goes on from there.
 
@@ -33,6 +34,7 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
+from aeromap import windows
 from aeromap.camera import Camera, CameraModel, Pose
 from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor, sized
@@ -538,18 +540,33 @@ def _incremental_options(use_priors: bool) -> pycolmap.IncrementalPipelineOption
     return options
 
 
+#: Tracks per photo in the skeleton of a large block's adjustment (:mod:`aeromap.windows`).
+SKELETON_TRACKS = 200
+
+
 def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dict:
     """Final bundle adjustment with GPS priors and a robust loss: the distortion (and, if asked,
     the focal length) of each camera is refined; observations beyond ``2 × max_error_px`` and then
-    ``max_error_px`` are dropped between rounds. Returns the adjustment's figures."""
+    ``max_error_px`` are dropped between rounds. A block of more than ``partition_above`` photos
+    is put on its priors by a similarity and adjusted in windows of that many photos
+    (:mod:`aeromap.windows`): one adjustment of the whole does not grow linearly with the block.
+    Returns the adjustment's figures."""
     options = adjustment_options(config.refine_focal)
     observations = rec.compute_num_observations()
+    in_windows = rec.num_reg_images() > config.partition_above
+    if in_windows:
+        windows.align_to_priors(rec, priors)
     for threshold in (2 * config.max_error_px, config.max_error_px):
         pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
-        pycolmap.create_pose_prior_bundle_adjuster(
-            options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
+        if in_windows:
+            windows.adjust_skeleton(rec, priors, options, SKELETON_TRACKS)
+            count = windows.adjust_in_windows(rec, priors, options, config.partition_above)
+        else:
+            pycolmap.create_pose_prior_bundle_adjuster(
+                options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
     return {"observations": rec.compute_num_observations(),
-            "observations_dropped": observations - rec.compute_num_observations()}
+            "observations_dropped": observations - rec.compute_num_observations(),
+            **({"adjustment_windows": count} if in_windows else {})}
 
 
 def _rms(errors: np.ndarray) -> float:

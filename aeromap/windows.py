@@ -1,0 +1,129 @@
+"""The final adjustment of a large block: a skeleton of the whole, then window by window.
+
+One bundle adjustment of a whole block holds every observation in one Ceres problem: at 2,000
+photos (8.8 M observations) it takes more than 8 GB and, on one thread, more than half an hour.
+Here it is done in two steps:
+
+1. **The skeleton** (:func:`adjust_skeleton`): every photo's pose, with its GPS prior, and the
+   lens, adjusted on a copy of the block that keeps only the ``per_photo`` longest tracks of each
+   photo. This takes out what is wrong across the whole block (a dome from a lens not yet
+   refined, a drift of scale), which windows alone would only creep towards.
+2. **The windows** (:func:`adjust_in_windows`): the block cut into compact windows of at most
+   ``most`` photos (:func:`split`), each adjusted in turn with every point its photos see; the
+   other photos that see those points take part with their poses held, so each window is tied to
+   its neighbours as it is solved. The lens is held.
+
+Memory is that of the skeleton's few points or of one window; time grows with the photo count.
+
+Frames: the reconstruction's local Cartesian frame (the site CRS minus the block's origin,
+metres), the frame of the pose priors.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pycolmap
+import pycolmap.cost_functions as costs
+from pyceres import LinearSolverType
+
+from aeromap.georef import add_cost
+
+
+def split(centres: np.ndarray, most: int) -> list[np.ndarray]:
+    """Windows of the photos at ``centres`` (N, 2): index arrays of at most ``most`` photos, each
+    a compact patch, the block halved at the median across its longer side until small enough."""
+    parts, windows = [np.arange(len(centres))], []
+    while parts:
+        part = parts.pop()
+        if len(part) <= most:
+            windows.append(part)
+            continue
+        xy = centres[part]
+        across = int(np.argmax(np.ptp(xy, axis=0)))
+        ordered = part[np.argsort(xy[:, across], kind="stable")]
+        parts += [ordered[len(ordered) // 2:], ordered[:len(ordered) // 2]]
+    return windows
+
+
+def align_to_priors(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior]) -> None:
+    """Move the block by the similarity that best puts its photos' centres on their GPS priors
+    (RANSAC at about three sigma of the priors, as COLMAP's pose-prior adjustment does)."""
+    pairs = [(rec.image(p.corr_data_id.id).projection_center(), p.position) for p in priors
+             if rec.exists_image(p.corr_data_id.id) and rec.image(p.corr_data_id.id).has_pose]
+    if len(pairs) < 3:
+        return
+    sigma = np.sqrt(np.median([np.trace(p.position_covariance) / 3 for p in priors]))
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = float(np.sqrt(7.815) * sigma)           # chi-square, 3 dof, 95 %
+    src, tgt = (np.array(column) for column in zip(*pairs))
+    found = pycolmap.estimate_sim3d_robust(src, tgt, ransac)
+    if found is not None:
+        rec.transform(found["tgt_from_src"])
+
+
+def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
+                    options: pycolmap.BundleAdjustmentOptions, per_photo: int) -> None:
+    """Adjust every photo's pose and the lens of ``rec`` on its ``per_photo`` longest tracks per
+    photo (a thinned copy); the points stay as they are, for the windows to refine."""
+    keep: set[int] = set()
+    for image_id in rec.reg_image_ids():
+        seen = sorted(_points_seen(rec.image(image_id)), key=lambda i: (-rec.point3D(i).track.length(), i))
+        keep.update(seen[:per_photo])
+    skeleton = pycolmap.Reconstruction(rec)
+    for point3D_id in [i for i in skeleton.point3D_ids() if i not in keep]:
+        skeleton.delete_point3D(point3D_id)
+    direct = copy.deepcopy(options)   # COLMAP's choice above 1,000 photos, iterative, is far slower here
+    direct.ceres.auto_select_solver_type = False
+    direct.ceres.solver_options.linear_solver_type = LinearSolverType.SPARSE_SCHUR
+    _adjust_window(skeleton, sorted(skeleton.reg_image_ids()), _by_image(priors), direct,
+                   hold_lens=False, fix_gauge=not priors)
+    for frame_id, frame in skeleton.frames.items():
+        if frame.has_pose:
+            rec.frame(frame_id).rig_from_world = frame.rig_from_world
+    for camera_id, camera in skeleton.cameras.items():
+        rec.camera(camera_id).params = camera.params
+
+
+def adjust_in_windows(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
+                      options: pycolmap.BundleAdjustmentOptions, most: int) -> int:
+    """One pass over the block's windows of at most ``most`` photos, the lens held (see the
+    module's note). Photos without a prior are placed by their neighbours. Returns the number
+    of windows."""
+    ids = np.array(sorted(rec.reg_image_ids()))
+    centres = np.array([rec.image(i).projection_center()[:2] for i in ids])
+    windows = split(centres, most)
+    for window in windows:
+        _adjust_window(rec, [int(i) for i in ids[window]], _by_image(priors), options, hold_lens=True, fix_gauge=False)
+    return len(windows)
+
+
+def _by_image(priors: list[pycolmap.PosePrior]) -> dict[int, pycolmap.PosePrior]:
+    return {p.corr_data_id.id: p for p in priors}
+
+
+def _adjust_window(rec: pycolmap.Reconstruction, image_ids: list[int], priors: dict[int, pycolmap.PosePrior],
+                   options: pycolmap.BundleAdjustmentOptions, hold_lens: bool, fix_gauge: bool) -> None:
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in image_ids:
+        config.add_image(image_id)
+        for point3D_id in _points_seen(rec.image(image_id)):
+            config.add_variable_point(point3D_id)   # with its other photos' observations, poses held
+    if hold_lens:
+        for camera_id in {rec.image(i).camera_id for i in image_ids}:
+            config.set_constant_cam_intrinsics(camera_id)
+    if fix_gauge:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
+    for image_id in image_ids:
+        if image_id in priors:
+            prior = priors[image_id]
+            pose = rec.frame(rec.image(image_id).frame_id).rig_from_world.params
+            add_cost(adjuster.problem, costs.AbsolutePosePositionPriorCost(prior.position_covariance, prior.position),
+                     None, [pose])
+    adjuster.solve()
+
+
+def _points_seen(image: pycolmap.Image) -> set[int]:
+    return {image.point2D(i).point3D_id for i in image.get_observation_point2D_idxs()}
