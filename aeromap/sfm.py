@@ -332,7 +332,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
                                                       config.refine_focal)
             adjusted, xyz, turned = to_frames(rec, by_name, origin), sparse_points(rec, origin), 0.0
         else:
-            adjustment, control_report = adjust(rec, gps, config), None
+            adjustment, control_report = adjust(rec, gps, config, tick("adjustment")), None
             if not tagged:                         # nothing places the block: level it, to scale if told
                 adjustment["flight_height"] = level_block(rec, config.flight_height)
             adjusted, xyz = to_frames(rec, by_name, origin), sparse_points(rec, origin)
@@ -544,26 +544,28 @@ def _incremental_options(use_priors: bool) -> pycolmap.IncrementalPipelineOption
 SKELETON_TRACKS = 200
 
 
-def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig) -> dict:
+def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig, progress: Progress = _ignore) -> dict:
     """Final bundle adjustment with GPS priors and a robust loss: the distortion (and, if asked,
     the focal length) of each camera is refined; observations beyond ``2 × max_error_px`` and then
     ``max_error_px`` are dropped between rounds. A block of more than ``partition_above`` photos
-    is put on its priors by a similarity and adjusted in windows of that many photos
-    (:mod:`aeromap.windows`): one adjustment of the whole does not grow linearly with the block.
-    Returns the adjustment's figures."""
+    is put on its priors by a similarity and adjusted on a skeleton and in windows of that many
+    photos (:mod:`aeromap.windows`): one adjustment of the whole grows faster than the block.
+    Returns the adjustment's figures; ``progress`` counts the steps."""
     options = adjustment_options(config.refine_focal)
     observations = rec.compute_num_observations()
     in_windows = rec.num_reg_images() > config.partition_above
     if in_windows:
         windows.align_to_priors(rec, priors)
-    for threshold in (2 * config.max_error_px, config.max_error_px):
+    thresholds = (2 * config.max_error_px, config.max_error_px)
+    for done, threshold in enumerate(thresholds):
         pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
         if in_windows:
-            windows.adjust_skeleton(rec, priors, options, SKELETON_TRACKS)
-            count = windows.adjust_in_windows(rec, priors, options, config.partition_above)
+            count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS,
+                                         lambda i, n: progress(done * n + i, len(thresholds) * n))
         else:
             pycolmap.create_pose_prior_bundle_adjuster(
                 options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
+            progress(done + 1, len(thresholds))
     return {"observations": rec.compute_num_observations(),
             "observations_dropped": observations - rec.compute_num_observations(),
             **({"adjustment_windows": count} if in_windows else {})}

@@ -8,7 +8,7 @@ Here it is done in two steps:
    lens, adjusted on a copy of the block that keeps only the ``per_photo`` longest tracks of each
    photo. This takes out what is wrong across the whole block (a dome from a lens not yet
    refined, a drift of scale), which windows alone would only creep towards.
-2. **The windows** (:func:`adjust_in_windows`): the block cut into compact windows of at most
+2. **The windows** (:func:`adjust_block` does both): the block cut into compact windows of at most
    ``most`` photos (:func:`split`), each adjusted in turn with every point its photos see; the
    other photos that see those points take part with their poses held, so each window is tied to
    its neighbours as it is solved. The lens is held.
@@ -22,6 +22,7 @@ metres), the frame of the pose priors.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 
 import numpy as np
 import pycolmap
@@ -67,10 +68,10 @@ def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrio
                     options: pycolmap.BundleAdjustmentOptions, per_photo: int) -> None:
     """Adjust every photo's pose and the lens of ``rec`` on its ``per_photo`` longest tracks per
     photo (a thinned copy); the points stay as they are, for the windows to refine."""
+    lengths = {point3D_id: point.track.length() for point3D_id, point in rec.points3D.items()}
     keep: set[int] = set()
     for image_id in rec.reg_image_ids():
-        seen = sorted(_points_seen(rec.image(image_id)), key=lambda i: (-rec.point3D(i).track.length(), i))
-        keep.update(seen[:per_photo])
+        keep.update(sorted(_points_seen(rec.image(image_id)), key=lambda i: (-lengths[i], i))[:per_photo])
     skeleton = pycolmap.Reconstruction(rec)
     for point3D_id in [i for i in skeleton.point3D_ids() if i not in keep]:
         skeleton.delete_point3D(point3D_id)
@@ -86,16 +87,19 @@ def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrio
         rec.camera(camera_id).params = camera.params
 
 
-def adjust_in_windows(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
-                      options: pycolmap.BundleAdjustmentOptions, most: int) -> int:
-    """One pass over the block's windows of at most ``most`` photos, the lens held (see the
-    module's note). Photos without a prior are placed by their neighbours. Returns the number
-    of windows."""
+def adjust_block(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
+                 options: pycolmap.BundleAdjustmentOptions, most: int, per_photo: int,
+                 progress: Callable[[int, int], None] = lambda done, total: None) -> int:
+    """One round: the skeleton of ``per_photo`` tracks per photo, then each window of at most
+    ``most`` photos, the lens held (see the module's note); ``progress(done, total)`` after each.
+    Photos without a prior are placed by their neighbours. Returns the number of windows."""
     ids = np.array(sorted(rec.reg_image_ids()))
-    centres = np.array([rec.image(i).projection_center()[:2] for i in ids])
-    windows = split(centres, most)
-    for window in windows:
+    windows = split(np.array([rec.image(i).projection_center()[:2] for i in ids]), most)
+    adjust_skeleton(rec, priors, options, per_photo)
+    progress(1, 1 + len(windows))
+    for n, window in enumerate(windows):
         _adjust_window(rec, [int(i) for i in ids[window]], _by_image(priors), options, hold_lens=True, fix_gauge=False)
+        progress(2 + n, 1 + len(windows))
     return len(windows)
 
 
@@ -126,4 +130,4 @@ def _adjust_window(rec: pycolmap.Reconstruction, image_ids: list[int], priors: d
 
 
 def _points_seen(image: pycolmap.Image) -> set[int]:
-    return {image.point2D(i).point3D_id for i in image.get_observation_point2D_idxs()}
+    return {p.point3D_id for p in image.get_observation_points2D()}

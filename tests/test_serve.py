@@ -258,7 +258,7 @@ def test_cancel_mid_stage_then_restart_with_other_options(node, survey, tmp_path
     client = pyodm.Node("127.0.0.1", node.port)
     task = client.create_task(photos_of(survey))                   # full mode: long enough to cancel
     deadline = time.time() + 120
-    while node.get(f"/task/{task.uuid}/stage").get("stage") not in ("features", "matching", "mapping", "ortho"):
+    while node.get(f"/task/{task.uuid}/stage").get("stage") not in ("features", "matching", "mapping", "adjustment", "ortho"):
         assert time.time() < deadline, "the task never started its sfm stage"
         time.sleep(0.2)
     assert node.get(f"/task/{task.uuid}/info")["status"]["code"] == 20
@@ -345,7 +345,7 @@ def test_server_killed_mid_task_finishes_it_on_restart(survey, cli_full, tmp_pat
     server = ServerProcess(tmp_path / "data").start()
     task = pyodm.Node("127.0.0.1", server.port).create_task(photos_of(survey))
     deadline = time.time() + 120
-    while server.get(f"/task/{task.uuid}/stage").get("stage") not in ("mapping", "ortho"):
+    while server.get(f"/task/{task.uuid}/stage").get("stage") not in ("mapping", "adjustment", "ortho"):
         assert time.time() < deadline
         time.sleep(0.2)
     server.kill()

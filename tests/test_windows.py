@@ -72,11 +72,30 @@ def test_a_skeleton_and_windows_give_what_one_whole_adjustment_gives(block):
     pycolmap.create_pose_prior_bundle_adjuster(options, pycolmap.PosePriorBundleAdjustmentOptions(),
                                                every_photo(whole), priors, whole).solve()
     parts = _disturbed(rec, 2)
-    windows.adjust_skeleton(parts, priors, options, per_photo=60)
-    assert windows.adjust_in_windows(parts, priors, options, most=15) == 4
+    steps = []
+    assert windows.adjust_block(parts, priors, options, most=15, per_photo=60,
+                                progress=lambda done, total: steps.append((done, total))) == 4
+    assert steps == [(k, 5) for k in range(1, 6)]                  # the skeleton, then 4 windows
     start, errors, reference = (_centre_errors(r, truth) for r in (_disturbed(rec, 2), parts, whole))
     print(f"centre errors, m: disturbed {start.mean():.4f}, whole {reference.mean():.4f}, in windows {errors.mean():.4f}")
     assert start.mean() > 0.1
     assert errors.mean() <= 1.1 * reference.mean() and errors.max() < 2 * PRIOR_SIGMA
     lens = [c.params[3] for c in parts.cameras.values()]
     assert lens == pytest.approx([c.params[3] for c in rec.cameras.values()], abs=0.005)
+
+
+def test_a_block_without_gps_keeps_its_shape_in_windows(block):
+    """No priors at all: three points of the skeleton hold the block, the windows their
+    neighbours; the shape comes back to the true one up to a similarity."""
+    rec, truth, _ = block
+    before, parts = _shape_error(_disturbed(rec, 3), truth), _disturbed(rec, 3)
+    windows.adjust_block(parts, [], adjustment_options(refine_focal=False), most=15, per_photo=60)
+    print(f"shape error, m: disturbed {before:.4f}, in windows {_shape_error(parts, truth):.4f}")
+    assert before > 0.1 and _shape_error(parts, truth) < 0.03
+
+
+def _shape_error(rec: pycolmap.Reconstruction, truth: dict) -> float:
+    """Mean distance of the centres from the true ones after the best similarity, m."""
+    ours, true = np.array([rec.image(i).projection_center() for i in truth]), np.array(list(truth.values()))
+    found = pycolmap.estimate_sim3d(ours, true)
+    return float(np.linalg.norm(np.array([found * c for c in ours]) - true, axis=1).mean())
