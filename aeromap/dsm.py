@@ -8,8 +8,9 @@ matched with ``cv2.StereoSGBM`` both ways (left-right check) over all the dispar
 may have, and what that leaves unmatched again over a narrow band around the largest disparity
 matched nearby (:func:`match_near`: roofs with little or repeating texture, seen near the edge of
 a photo as tall roofs are, otherwise take a false period of their pattern or none). It is then
-triangulated with ``Q`` and reduced, in its own task, to per-cell medians on the DSM grid. The DSM
-is the median over pairs of those, small holes are interpolated (as heights above the terrain) and
+triangulated with ``Q`` and reduced, in its own task, to per-cell medians on the DSM grid; those
+are kept on disk by tile of the grid as they arrive (:class:`SpilledCells`), so memory holds one
+tile's, not every pair's. The DSM is the median over pairs of those, tile by tile, small holes are interpolated (as heights above the terrain) and
 the rest take the terrain. Each photo is paired in two baseline directions with its best
 neighbour on either side: the top of a tall object near a photo's edge is seen by the next photo
 on that side only.
@@ -21,8 +22,10 @@ Frames: world = (E, N, height) in the terrain's CRS; a pair's rectified frame is
 from __future__ import annotations
 
 import logging
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -40,6 +43,9 @@ log = logging.getLogger(__name__)
 
 #: Robust standard deviation from the median absolute deviation of a normal sample.
 MAD_SIGMA = 1.4826
+
+#: Cells per side of the DSM tiles in which the pairs' heights are kept on disk and fused.
+FUSE_TILE = 1024
 
 #: A photo's pairs run in baseline directions this far apart (degrees) where its neighbours allow.
 MIN_TURN_DEG = 30.0
@@ -150,21 +156,27 @@ def dsm_from_photos(frames: list[Frame], terrain: Terrain, bounds: tuple[float, 
     tasks = [PairTask(frames[i], frames[j], search_heights(frames[i], terrain, config),
                       (grid.left, grid.top, grid.res, *grid.shape), config) for i, j in pairs]
     executor = executor or SerialExecutor()
-    results = list(executor.map(match_pair, tasks, progress=progress))
-    matched = [r for r in results if r.error is None]
-    skipped = [{"pair": list(r.names), "reason": r.error} for r in results if r.error is not None]
-    if not matched:
-        raise ReconstructionError(f"none of the {len(pairs)} photo pairs could be matched for the DSM: "
-                                  + "; ".join(f"{s['pair'][0]}–{s['pair'][1]}: {s['reason']}" for s in skipped[:5]))
-    heights, rejected = fuse(matched, grid.shape, config.max_spread)
+    matched, points, skipped = 0, 0, []
+    with tempfile.TemporaryDirectory(prefix="aeromap-dsm-") as folder:
+        cells = SpilledCells(Path(folder), grid.shape)
+        for result in executor.map(match_pair, tasks, progress=progress):
+            if result.error is None:
+                cells.add(result)
+                matched, points = matched + 1, points + result.points
+            else:
+                skipped.append({"pair": list(result.names), "reason": result.error})
+        if not matched:
+            raise ReconstructionError(f"none of the {len(pairs)} photo pairs could be matched for the DSM: "
+                                      + "; ".join(f"{s['pair'][0]}–{s['pair'][1]}: {s['reason']}" for s in skipped[:5]))
+        heights, rejected = cells.fuse(config.max_spread)
     ground = _ground(terrain, grid)
     dsm, interpolated, fallback = fill_holes(heights, ground, res, config.fill_distance)
-    report = {"pairs_matched": len(matched), "pairs_skipped": skipped,
-              "points": int(sum(r.points for r in matched)), "decode_reduction": config.reduction,
+    report = {"pairs_matched": matched, "pairs_skipped": skipped,
+              "points": points, "decode_reduction": config.reduction,
               "cells": int(dsm.size), "cells_matched": int(np.isfinite(heights).sum()),
               "cells_rejected_spread": rejected, "cells_interpolated": interpolated, "cells_terrain": fallback}
     log.info("DSM %s at %.2f m: %d pairs (%d skipped), %d points, %d cells matched, %d interpolated, "
-             "%d from the terrain", grid.shape, res, len(matched), len(skipped), report["points"],
+             "%d from the terrain", grid.shape, res, matched, len(skipped), points,
              report["cells_matched"], interpolated, fallback)
     return Terrain(dsm, grid), report
 
@@ -492,19 +504,48 @@ def _group_median(sorted_values: np.ndarray, starts: np.ndarray, counts: np.ndar
     return (sorted_values[starts + (counts - 1) // 2] + sorted_values[starts + counts // 2]) / 2
 
 
-def fuse(results: list[PairResult], shape: tuple[int, int], max_spread: float) -> tuple[np.ndarray, int]:
-    """Heights (rows, cols) float32, NaN where no pair has one: per cell, the median of the pairs'
-    heights, dropped where their robust spread exceeds ``max_spread``; and how many were dropped."""
-    cells, z, starts, counts = _groups(np.concatenate([r.cells for r in results]),
-                                       np.concatenate([r.z for r in results]))
+class SpilledCells:
+    """The pairs' per-cell heights (:class:`PairResult`) on a DSM grid of ``shape`` (rows, cols),
+    appended to files in ``folder``, one pair of files (cells int64, heights float32) per tile of
+    ``tile`` × ``tile`` cells, and fused tile by tile."""
+
+    def __init__(self, folder: Path, shape: tuple[int, int], tile: int = FUSE_TILE):
+        self.folder, self.shape, self.tile = folder, shape, tile
+        self.tiles_across = -(-shape[1] // tile)
+
+    def add(self, result: PairResult) -> None:
+        rows, cols = np.divmod(result.cells, self.shape[1])
+        tiles = (rows // self.tile) * self.tiles_across + cols // self.tile
+        order = np.argsort(tiles, kind="stable")
+        tiles, cells, z = tiles[order], result.cells[order].astype(np.int64), result.z[order].astype(np.float32)
+        starts = np.flatnonzero(np.r_[True, tiles[1:] != tiles[:-1]]) if tiles.size else []
+        for start, end in zip(starts, [*starts[1:], tiles.size]):
+            for suffix, values in ((".cells", cells), (".z", z)):
+                with open(self.folder / f"{tiles[start]}{suffix}", "ab") as file:
+                    file.write(values[start:end].tobytes())
+
+    def fuse(self, max_spread: float) -> tuple[np.ndarray, int]:
+        """Heights (rows, cols) float32 from :func:`fuse`, tile by tile; cells dropped for spread."""
+        heights, rejected = np.full(self.shape, np.nan, np.float32), 0
+        for path in sorted(self.folder.glob("*.cells")):
+            cells, z, dropped = fuse(np.fromfile(path, np.int64), np.fromfile(path.with_suffix(".z"), np.float32),
+                                     max_spread)
+            heights.flat[cells] = z
+            rejected += dropped
+        return heights, rejected
+
+
+def fuse(cells: np.ndarray, z: np.ndarray, max_spread: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """The pairs' heights ``z`` (M,) in flat cells ``cells`` (M,) fused: per cell, the median of
+    its pairs' heights, dropped where their robust spread exceeds ``max_spread``. Returns the cells
+    kept (K,), their heights (K,) and how many were dropped."""
+    cells, z, starts, counts = _groups(cells, z)
     median = _group_median(z, starts, counts)
     group = np.repeat(np.arange(starts.size), counts)
     _, dev, _, _ = _groups(group, np.abs(z - median[group]))
     spread = MAD_SIGMA * _group_median(dev, starts, counts)
     keep = spread <= max_spread
-    heights = np.full(shape, np.nan, np.float32)
-    heights.flat[cells[starts[keep]]] = median[keep]
-    return heights, int((~keep).sum())
+    return cells[starts[keep]], median[keep].astype(np.float32), int((~keep).sum())
 
 
 def _ground(terrain: Terrain, grid: Grid) -> np.ndarray:

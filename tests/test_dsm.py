@@ -8,7 +8,8 @@ import pytest
 from scipy import ndimage
 
 from aeromap.camera import load_cameras
-from aeromap.dsm import DsmConfig, PairTask, dsm_from_photos, fill_holes, match, match_pair, search_heights, select_pairs
+from aeromap.dsm import (DsmConfig, PairResult, PairTask, SpilledCells, dsm_from_photos, fill_holes, fuse, match,
+                         match_pair, search_heights, select_pairs)
 from aeromap.errors import ReconstructionError
 from aeromap.execute import ProcessExecutor, SerialExecutor
 from aeromap.frame import Frame
@@ -302,3 +303,25 @@ def test_matching_drops_what_the_right_photo_cannot_see():
     assert np.nanmedian(block_d) == pytest.approx(30, abs=0.2) and np.isfinite(block_d).mean() > 0.9
     assert np.nanmedian(ground_d) == pytest.approx(10, abs=0.2) and np.isfinite(ground_d).mean() > 0.9
     assert np.isnan(d[:, :64]).all()                               # SGBM's search margin
+
+
+def test_heights_kept_on_disk_by_tile_fuse_as_all_at_once(tmp_path):
+    """The pairs' cells spilled by tile (here 7 × 7 cells, so a pair spans several) and fused tile
+    by tile give the fusion of all of them at once, cell for cell."""
+    rng = np.random.default_rng(0)
+    shape = (30, 40)
+    results = []
+    for k in range(12):
+        cells = np.unique(rng.integers(0, shape[0] * shape[1], 400))
+        z = (10 + rng.normal(0, 0.1, cells.size) + (rng.random(cells.size) < 0.1) * rng.normal(0, 5, cells.size))
+        results.append(PairResult((f"a{k}", f"b{k}"), cells.astype(np.int64), z.astype(np.float32)))
+    spilled = SpilledCells(tmp_path, shape, tile=7)
+    for result in results:
+        spilled.add(result)
+    heights, rejected = spilled.fuse(max_spread=0.5)
+    cells, z, dropped = fuse(np.concatenate([r.cells for r in results]), np.concatenate([r.z for r in results]), 0.5)
+    once = np.full(shape, np.nan, np.float32)
+    once.flat[cells] = z
+    assert len(list(tmp_path.glob("*.cells"))) == 6 * 5
+    assert dropped > 0 and rejected == dropped
+    np.testing.assert_array_equal(heights, once)
