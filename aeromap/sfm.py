@@ -558,11 +558,11 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig, progre
         windows.align_to_priors(rec, priors)
     thresholds = (2 * config.max_error_px, config.max_error_px)
     for done, threshold in enumerate(thresholds):
-        pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
         if in_windows:
-            count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS,
+            count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS, threshold,
                                          lambda i, n: progress(done * n + i, len(thresholds) * n))
         else:
+            pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
             pycolmap.create_pose_prior_bundle_adjuster(
                 options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
             progress(done + 1, len(thresholds))

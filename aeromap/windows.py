@@ -6,8 +6,9 @@ Here it is done in two steps:
 
 1. **The skeleton** (:func:`adjust_skeleton`): every photo's pose, with its GPS prior, and the
    lens, adjusted on a copy of the block that keeps only the ``per_photo`` longest tracks of each
-   photo. This takes out what is wrong across the whole block (a dome from a lens not yet
-   refined, a drift of scale), which windows alone would only creep towards.
+   photo, with a robust loss. This takes out what is wrong across the whole block (partitions
+   merged out of shape, a dome from a lens not yet refined, a drift of scale), which windows
+   alone would only creep towards.
 2. **The windows** (:func:`adjust_block` does both): the block cut into compact windows of at most
    ``most`` photos (:func:`split`), each adjusted in turn with every point its photos see; the
    other photos that see those points take part with their poses held, so each window is tied to
@@ -75,10 +76,12 @@ def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrio
     skeleton = pycolmap.Reconstruction(rec)
     for point3D_id in [i for i in skeleton.point3D_ids() if i not in keep]:
         skeleton.delete_point3D(point3D_id)
-    direct = copy.deepcopy(options)   # COLMAP's choice above 1,000 photos, iterative, is far slower here
-    direct.ceres.auto_select_solver_type = False
-    direct.ceres.solver_options.linear_solver_type = LinearSolverType.SPARSE_SCHUR
-    _adjust_window(skeleton, sorted(skeleton.reg_image_ids()), _by_image(priors), direct,
+    robust = copy.deepcopy(options)
+    robust.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY   # the block's tracks are not
+    robust.ceres.loss_function_scale = 1.0                                # filtered yet: see adjust_block
+    robust.ceres.auto_select_solver_type = False   # COLMAP's choice above 1,000 photos, iterative, is far slower
+    robust.ceres.solver_options.linear_solver_type = LinearSolverType.SPARSE_SCHUR
+    _adjust_window(skeleton, sorted(skeleton.reg_image_ids()), _by_image(priors), robust,
                    hold_lens=False, fix_gauge=not priors)
     for frame_id, frame in skeleton.frames.items():
         if frame.has_pose:
@@ -88,19 +91,30 @@ def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrio
 
 
 def adjust_block(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
-                 options: pycolmap.BundleAdjustmentOptions, most: int, per_photo: int,
+                 options: pycolmap.BundleAdjustmentOptions, most: int, per_photo: int, max_error_px: float,
                  progress: Callable[[int, int], None] = lambda done, total: None) -> int:
-    """One round: the skeleton of ``per_photo`` tracks per photo, then each window of at most
-    ``most`` photos, the lens held (see the module's note); ``progress(done, total)`` after each.
-    Photos without a prior are placed by their neighbours. Returns the number of windows."""
+    """One round: the skeleton of ``per_photo`` tracks per photo (with a robust loss); every
+    point moved onto its poses, window by window (poses held); the observations farther than
+    ``max_error_px`` from their points dropped; then each window of at most ``most`` photos, the
+    lens held (see the module's note). ``progress(done, total)`` after the first two steps and
+    after each window. Photos without a prior are placed by their neighbours. Returns the number
+    of windows.
+
+    The skeleton and the points come before the filter: a block merged from partitions can be
+    metres out of shape, and a filter then drops good observations (half of them at 2,000
+    photos, leaving the block 1.2 m out of shape; this order gives 0.08 m)."""
     ids = np.array(sorted(rec.reg_image_ids()))
     windows = split(np.array([rec.image(i).projection_center()[:2] for i in ids]), most)
+    parts = [[int(i) for i in ids[window]] for window in windows]
     adjust_skeleton(rec, priors, options, per_photo)
-    progress(1, 1 + len(windows))
-    for n, window in enumerate(windows):
-        _adjust_window(rec, [int(i) for i in ids[window]], _by_image(priors), options, hold_lens=True, fix_gauge=False)
-        progress(2 + n, 1 + len(windows))
-    return len(windows)
+    for part in parts:                               # the points follow the skeleton's poses
+        _adjust_window(rec, part, {}, options, hold_lens=True, hold_poses=True)
+    progress(1, 1 + len(parts))
+    pycolmap.ObservationManager(rec).filter_all_points3D(max_error_px, 1.0)
+    for n, part in enumerate(parts):
+        _adjust_window(rec, part, _by_image(priors), options, hold_lens=True)
+        progress(2 + n, 1 + len(parts))
+    return len(parts)
 
 
 def _by_image(priors: list[pycolmap.PosePrior]) -> dict[int, pycolmap.PosePrior]:
@@ -108,10 +122,16 @@ def _by_image(priors: list[pycolmap.PosePrior]) -> dict[int, pycolmap.PosePrior]
 
 
 def _adjust_window(rec: pycolmap.Reconstruction, image_ids: list[int], priors: dict[int, pycolmap.PosePrior],
-                   options: pycolmap.BundleAdjustmentOptions, hold_lens: bool, fix_gauge: bool) -> None:
+                   options: pycolmap.BundleAdjustmentOptions, hold_lens: bool, hold_poses: bool = False,
+                   fix_gauge: bool = False) -> None:
+    """Adjust the photos ``image_ids`` (their poses unless ``hold_poses``, each with its prior in
+    ``priors``), every point they see, and the lens unless ``hold_lens``; ``fix_gauge`` holds
+    three points (a block that nothing else places)."""
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in image_ids:
         config.add_image(image_id)
+        if hold_poses:
+            config.set_constant_rig_from_world_pose(rec.image(image_id).frame_id)
         for point3D_id in _points_seen(rec.image(image_id)):
             config.add_variable_point(point3D_id)   # with its other photos' observations, poses held
     if hold_lens:

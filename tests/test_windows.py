@@ -73,7 +73,7 @@ def test_a_skeleton_and_windows_give_what_one_whole_adjustment_gives(block):
                                                every_photo(whole), priors, whole).solve()
     parts = _disturbed(rec, 2)
     steps = []
-    assert windows.adjust_block(parts, priors, options, most=15, per_photo=60,
+    assert windows.adjust_block(parts, priors, options, most=15, per_photo=60, max_error_px=3.0,
                                 progress=lambda done, total: steps.append((done, total))) == 4
     assert steps == [(k, 5) for k in range(1, 6)]                  # the skeleton, then 4 windows
     start, errors, reference = (_centre_errors(r, truth) for r in (_disturbed(rec, 2), parts, whole))
@@ -89,7 +89,8 @@ def test_a_block_without_gps_keeps_its_shape_in_windows(block):
     neighbours; the shape comes back to the true one up to a similarity."""
     rec, truth, _ = block
     before, parts = _shape_error(_disturbed(rec, 3), truth), _disturbed(rec, 3)
-    windows.adjust_block(parts, [], adjustment_options(refine_focal=False), most=15, per_photo=60)
+    windows.adjust_block(parts, [], adjustment_options(refine_focal=False), most=15, per_photo=60,
+                         max_error_px=3.0)
     print(f"shape error, m: disturbed {before:.4f}, in windows {_shape_error(parts, truth):.4f}")
     assert before > 0.1 and _shape_error(parts, truth) < 0.03
 
