@@ -10,10 +10,10 @@ matched nearby (:func:`match_near`: roofs with little or repeating texture, seen
 a photo as tall roofs are, otherwise take a false period of their pattern or none). It is then
 triangulated with ``Q`` and reduced, in its own task, to per-cell medians on the DSM grid; those
 are kept on disk by tile of the grid as they arrive (:class:`SpilledCells`), so memory holds one
-tile's, not every pair's. The DSM is the median over pairs of those, tile by tile, small holes are interpolated (as heights above the terrain) and
-the rest take the terrain. Each photo is paired in two baseline directions with its best
-neighbour on either side: the top of a tall object near a photo's edge is seen by the next photo
-on that side only.
+tile's, not every pair's. The DSM is the median over pairs of those, tile by tile; small holes
+are interpolated (as heights above the terrain) and the rest take the terrain. Each photo is
+paired in two baseline directions with its best neighbour on either side: the top of a tall
+object near a photo's edge is seen by the next photo on that side only.
 
 Frames: world = (E, N, height) in the terrain's CRS; a pair's rectified frame is a camera frame
 (x right, y down, z forward) at the first photo's centre, ``R_wr`` rectified → world.

@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 #: passed on the way to the next one).
 SHARES = {
     "full": {"photos": 2, "features": 20, "matching": 14, "mapping": 16, "adjustment": 8, "ortho": 38, "zip": 2},
-    "full+dsm": {"photos": 2, "features": 14, "matching": 10, "mapping": 12, "adjustment": 6, "dsm": 25, "ortho": 29, "zip": 2},
+    "full+dsm": {"photos": 2, "features": 14, "matching": 10, "mapping": 12, "adjustment": 6, "dsm": 25, "ortho": 29,
+                 "zip": 2},
     "quick": {"photos": 6, "ortho": 90, "zip": 4},
     "true": {"photos": 2, "features": 12, "matching": 9, "mapping": 11, "adjustment": 5, "dsm": 28, "ortho": 31, "zip": 2},
     "change": {"change": 95, "zip": 5},

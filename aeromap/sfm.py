@@ -560,7 +560,7 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig, progre
     for done, threshold in enumerate(thresholds):
         if in_windows:
             count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS, threshold,
-                                         lambda i, n: progress(done * n + i, len(thresholds) * n))
+                                         lambda i, n, done=done: progress(done * n + i, len(thresholds) * n))
         else:
             pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
             pycolmap.create_pose_prior_bundle_adjuster(

@@ -8,8 +8,19 @@ import pytest
 from scipy import ndimage
 
 from aeromap.camera import load_cameras
-from aeromap.dsm import (DsmConfig, PairResult, PairTask, SpilledCells, dsm_from_photos, fill_holes, fuse, match,
-                         match_pair, search_heights, select_pairs)
+from aeromap.dsm import (
+    DsmConfig,
+    PairResult,
+    PairTask,
+    SpilledCells,
+    dsm_from_photos,
+    fill_holes,
+    fuse,
+    match,
+    match_pair,
+    search_heights,
+    select_pairs,
+)
 from aeromap.errors import ReconstructionError
 from aeromap.execute import ProcessExecutor, SerialExecutor
 from aeromap.frame import Frame

@@ -258,7 +258,8 @@ def test_cancel_mid_stage_then_restart_with_other_options(node, survey, tmp_path
     client = pyodm.Node("127.0.0.1", node.port)
     task = client.create_task(photos_of(survey))                   # full mode: long enough to cancel
     deadline = time.time() + 120
-    while node.get(f"/task/{task.uuid}/stage").get("stage") not in ("features", "matching", "mapping", "adjustment", "ortho"):
+    started = ("features", "matching", "mapping", "adjustment", "ortho")
+    while node.get(f"/task/{task.uuid}/stage").get("stage") not in started:
         assert time.time() < deadline, "the task never started its sfm stage"
         time.sleep(0.2)
     assert node.get(f"/task/{task.uuid}/info")["status"]["code"] == 20
