@@ -622,7 +622,7 @@ def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g
     coarse = Grid.covering(grid.crs, grid.bounds, res)
     cache = PhotoCache(reduction_for(res, gsd), budget_mb=300)
     sums, counts = np.zeros((n, n, 3)), np.zeros((n, n))
-    for window in coarse.windows(512):
+    for window in coarse.windows(_gain_window(scene, res)):
         sub = coarse.window_grid(window)
         needed = [f for f, box in zip(scene.frames, scene.boxes) if sub.slices(box) is not None and f not in cache]
         tasks = [(frame, cache.reduction) for frame in needed]
@@ -630,6 +630,13 @@ def photo_gains(scene: _Scene, grid: Grid, terrain: Terrain, gsd: float, sigma_g
             cache.put(frame, *decoded)
         overlap_stats(*_patches(scene, sub, terrain, cache), sums, counts)
     return solve_gains(overlap_means(sums, counts), counts, sigma_g=sigma_g)
+
+
+def _gain_window(scene: _Scene, res: float) -> int:
+    """Side (pixels at ``res``) of the gain statistics' windows: about a photo's footprint, so
+    that each holds a few dozen photos whatever the survey's size (their patches are stacked)."""
+    sides = [min(east - west, north - south) for west, south, east, north in scene.boxes]
+    return int(np.clip(np.median(sides) / res, 64, 512)) if sides else 512
 
 
 def _decode_task(task: tuple[Frame, int]) -> tuple[np.ndarray | None, str | None]:

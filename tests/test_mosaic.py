@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from aeromap.mosaic import (
+    _gain_window,
+    _Scene,
     blend_box,
     blend_window,
     edge_distance,
@@ -222,6 +224,17 @@ def test_default_prior_shrinks_the_correction():
     spread = corrected.max(0) / corrected.min(0) - 1
     assert (spread < 0.15).all() and (spread > 0.02).all()          # 50 % before
     assert np.abs(gains[:3] - 1).max() < 0.25
+
+
+def test_gain_windows_span_about_a_footprint_whatever_the_survey_size():
+    """The gain statistics stack the patches of every photo in a window: their windows follow the
+    photos' footprints (80 × 60 m here), not the coarse grid's extent, so a larger survey means
+    more windows, not more photos in each."""
+    boxes = [(x, 0.0, x + 80.0, 60.0) for x in np.arange(0.0, 2000.0, 20.0)]
+    scene = _Scene([], boxes, np.ones((len(boxes), 3)))
+    assert _gain_window(scene, 0.5) == 120
+    assert _gain_window(scene, 0.05) == 512 and _gain_window(scene, 5.0) == 64     # clipped
+    assert _gain_window(_Scene([], [], np.ones((0, 3))), 0.5) == 512
 
 
 # --- blend_window -------------------------------------------------------------------------------
