@@ -1,4 +1,4 @@
-"""The final adjustment of a large block: a skeleton of the whole, then window by window.
+"""The final adjustment of a large block: its poses on a skeleton, then its points window by window.
 
 One bundle adjustment of a whole block holds every observation in one Ceres problem: at 2,000
 photos (8.8 M observations) it takes more than 8 GB and, on one thread, more than half an hour.
@@ -7,18 +7,18 @@ Here it is done in two steps:
 1. **The skeleton** (:func:`adjust_skeleton`): every photo's pose, with its GPS prior, and the
    lens, adjusted on a copy of the block that keeps only the ``per_photo`` longest tracks of each
    photo, with a robust loss. This takes out what is wrong across the whole block (partitions
-   merged out of shape, a dome from a lens not yet refined, a drift of scale), which windows
-   alone would only creep towards.
-2. **The windows** (:func:`adjust_block` does both): the block cut into compact windows of at most
-   ``most`` photos (:func:`split`), each adjusted in turn with every point its photos see; the
-   other photos that see those points take part with their poses held, so each window is tied to
-   its neighbours as it is solved. The lens is held.
+   merged out of shape, a dome from a lens not yet refined, a drift of scale).
+2. **The points** (:func:`adjust_block` does both): the block cut into compact windows of at
+   most ``most`` photos (:func:`split`), and every point their photos see adjusted onto the
+   skeleton's poses, window by window, with every photo that sees it (poses and lens held).
 
-Memory is that of the skeleton's few points or of one window; time grows with the photo count.
+Windows that also adjust their photos' poses (the neighbours held) were tried: at 2,000 photos
+they pulled the block 0.8 m out of the shape the skeleton had given it (0.05 m).
+
+Memory is that of the skeleton's few points or of one window's; time grows with the photo count.
 
 Frames: the reconstruction's local Cartesian frame (the site CRS minus the block's origin,
-metres), the frame of the pose priors.
-"""
+metres), the frame of the pose priors."""
 
 from __future__ import annotations
 
@@ -93,28 +93,24 @@ def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrio
 def adjust_block(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
                  options: pycolmap.BundleAdjustmentOptions, most: int, per_photo: int, max_error_px: float,
                  progress: Callable[[int, int], None] = lambda done, total: None) -> int:
-    """One round: the skeleton of ``per_photo`` tracks per photo (with a robust loss); every
-    point moved onto its poses, window by window (poses held); the observations farther than
-    ``max_error_px`` from their points dropped; then each window of at most ``most`` photos, the
-    lens held (see the module's note). ``progress(done, total)`` after the first two steps and
-    after each window. Photos without a prior are placed by their neighbours. Returns the number
-    of windows.
+    """One round: the skeleton of ``per_photo`` tracks per photo (with a robust loss), then
+    every point adjusted onto its poses in windows of at most ``most`` photos (poses and lens
+    held), then the observations farther than ``max_error_px`` from their points dropped (see
+    the module's note). ``progress(done, total)`` after the skeleton and after each window.
+    Returns the number of windows.
 
     The skeleton and the points come before the filter: a block merged from partitions can be
     metres out of shape, and a filter then drops good observations (half of them at 2,000
     photos, leaving the block 1.2 m out of shape; this order gives 0.08 m)."""
     ids = np.array(sorted(rec.reg_image_ids()))
     windows = split(np.array([rec.image(i).projection_center()[:2] for i in ids]), most)
-    parts = [[int(i) for i in ids[window]] for window in windows]
     adjust_skeleton(rec, priors, options, per_photo)
-    for part in parts:                               # the points follow the skeleton's poses
-        _adjust_window(rec, part, {}, options, hold_lens=True, hold_poses=True)
-    progress(1, 1 + len(parts))
+    progress(1, 1 + len(windows))
+    for n, window in enumerate(windows):
+        _adjust_window(rec, [int(i) for i in ids[window]], {}, options, hold_lens=True, hold_poses=True)
+        progress(2 + n, 1 + len(windows))
     pycolmap.ObservationManager(rec).filter_all_points3D(max_error_px, 1.0)
-    for n, part in enumerate(parts):
-        _adjust_window(rec, part, _by_image(priors), options, hold_lens=True)
-        progress(2 + n, 1 + len(parts))
-    return len(parts)
+    return len(windows)
 
 
 def _by_image(priors: list[pycolmap.PosePrior]) -> dict[int, pycolmap.PosePrior]:
