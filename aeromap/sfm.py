@@ -548,27 +548,27 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig, progre
     """Final bundle adjustment with GPS priors and a robust loss: the distortion (and, if asked,
     the focal length) of each camera is refined; observations beyond ``2 × max_error_px`` and then
     ``max_error_px`` are dropped between rounds. A block of more than ``partition_above`` photos
-    is put on its priors by a similarity and adjusted on a skeleton and in windows of that many
-    photos (:mod:`aeromap.windows`): one adjustment of the whole grows faster than the block.
+    is put on its priors by a similarity and adjusted once on a skeleton, its points in windows
+    of that many photos, then filtered at ``max_error_px`` (:mod:`aeromap.windows`): one
+    adjustment of the whole grows faster than the block, and a second round of the skeleton, on
+    the filtered block, pulled the 2,000-photo block from 0.08 to 1.1 m out of shape.
     Returns the adjustment's figures; ``progress`` counts the steps."""
     options = adjustment_options(config.refine_focal)
     observations = rec.compute_num_observations()
-    in_windows = rec.num_reg_images() > config.partition_above
-    if in_windows:
+    if rec.num_reg_images() > config.partition_above:
         windows.align_to_priors(rec, priors)
+        count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS,
+                                     config.max_error_px, progress)
+        return {"observations": rec.compute_num_observations(),
+                "observations_dropped": observations - rec.compute_num_observations(), "adjustment_windows": count}
     thresholds = (2 * config.max_error_px, config.max_error_px)
     for done, threshold in enumerate(thresholds):
-        if in_windows:
-            count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS, threshold,
-                                         lambda i, n, done=done: progress(done * n + i, len(thresholds) * n))
-        else:
-            pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
-            pycolmap.create_pose_prior_bundle_adjuster(
-                options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
-            progress(done + 1, len(thresholds))
+        pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
+        pycolmap.create_pose_prior_bundle_adjuster(
+            options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
+        progress(done + 1, len(thresholds))
     return {"observations": rec.compute_num_observations(),
-            "observations_dropped": observations - rec.compute_num_observations(),
-            **({"adjustment_windows": count} if in_windows else {})}
+            "observations_dropped": observations - rec.compute_num_observations()}
 
 
 def _rms(errors: np.ndarray) -> float:

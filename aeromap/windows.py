@@ -93,7 +93,7 @@ def adjust_skeleton(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrio
 def adjust_block(rec: pycolmap.Reconstruction, priors: list[pycolmap.PosePrior],
                  options: pycolmap.BundleAdjustmentOptions, most: int, per_photo: int, max_error_px: float,
                  progress: Callable[[int, int], None] = lambda done, total: None) -> int:
-    """One round: the skeleton of ``per_photo`` tracks per photo (with a robust loss), then
+    """The skeleton of ``per_photo`` tracks per photo (with a robust loss), then
     every point adjusted onto its poses in windows of at most ``most`` photos (poses and lens
     held), then the observations farther than ``max_error_px`` from their points dropped (see
     the module's note). ``progress(done, total)`` after the skeleton and after each window.
