@@ -555,20 +555,20 @@ def adjust(rec: pycolmap.Reconstruction, priors: list, config: SfmConfig, progre
     Returns the adjustment's figures; ``progress`` counts the steps."""
     options = adjustment_options(config.refine_focal)
     observations = rec.compute_num_observations()
+    figures = {}
     if rec.num_reg_images() > config.partition_above:
         windows.align_to_priors(rec, priors)
-        count = windows.adjust_block(rec, priors, options, config.partition_above, SKELETON_TRACKS,
-                                     config.max_error_px, progress)
-        return {"observations": rec.compute_num_observations(),
-                "observations_dropped": observations - rec.compute_num_observations(), "adjustment_windows": count}
-    thresholds = (2 * config.max_error_px, config.max_error_px)
-    for done, threshold in enumerate(thresholds):
-        pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
-        pycolmap.create_pose_prior_bundle_adjuster(
-            options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
-        progress(done + 1, len(thresholds))
+        figures["adjustment_windows"] = windows.adjust_block(rec, priors, options, config.partition_above,
+                                                             SKELETON_TRACKS, config.max_error_px, progress)
+    else:
+        thresholds = (2 * config.max_error_px, config.max_error_px)
+        for done, threshold in enumerate(thresholds):
+            pycolmap.ObservationManager(rec).filter_all_points3D(threshold, 1.0)
+            pycolmap.create_pose_prior_bundle_adjuster(
+                options, pycolmap.PosePriorBundleAdjustmentOptions(), every_photo(rec), priors, rec).solve()
+            progress(done + 1, len(thresholds))
     return {"observations": rec.compute_num_observations(),
-            "observations_dropped": observations - rec.compute_num_observations()}
+            "observations_dropped": observations - rec.compute_num_observations(), **figures}
 
 
 def _rms(errors: np.ndarray) -> float:
