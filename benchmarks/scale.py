@@ -11,10 +11,13 @@ own, after waiting for a quiet machine. Per size it prints:
 * registered photos (of all), and the camera-centre RMSE against the truth (m);
 * throughput: photos per hour per core, as they are and in 12 MP equivalents (pixels / 12e6).
 
+Besides the three sizes, block ``12mp`` is 64 photos of 4000 × 3000 px (GSD 3.3 cm): the
+throughput of real 12 MP photos, measured rather than scaled by pixels.
+
 The bars (issue 20): time per photo at the largest size ≤ 1.5 × at 100, peak memory ≤ 1.5 ×,
 every photo registered, the centre RMSE no worse than at 100; ≥ 300 12-MP photos per hour per core.
 
-    python benchmarks/scale.py [--sizes 100 500 2000] [--work DIR] [--json PATH]
+    python benchmarks/scale.py [--blocks 100 500 2000 12mp] [--work DIR] [--json PATH]
 """
 
 from __future__ import annotations
@@ -39,21 +42,25 @@ from aeromap.simulate import SurveySpec, simulate  # noqa: E402
 #: Memory is sampled every this many seconds (runs take minutes; sampling costs CPU).
 peers.SAMPLE_S = 0.5
 
-#: Flight lines × photos per line of each size.
-BLOCKS = {100: (10, 10), 500: (20, 25), 2000: (40, 50)}
-PHOTO = (1200, 900)
+#: Each block's survey: the three sizes of 1200 × 900 px photos, and 64 photos of 12 MP.
+BLOCKS = {
+    "100": SurveySpec(lines=10, photos_per_line=10, image_width=1200, image_height=900),
+    "500": SurveySpec(lines=20, photos_per_line=25, image_width=1200, image_height=900),
+    "2000": SurveySpec(lines=40, photos_per_line=50, image_width=1200, image_height=900),
+    "12mp": SurveySpec(lines=8, photos_per_line=8, image_width=4000, image_height=3000, altitude=100.0,
+                       texture_res=0.03),
+}
+#: The block the others' time and memory per photo are compared with.
+BASE = "100"
 
 
-def survey(work: Path, size: int) -> Path:
-    """The folder (images/, truth/) of the ``size``-photo survey, rendered if not there yet."""
-    root = work / f"survey{size}"
+def survey(work: Path, block: str) -> Path:
+    """The folder (images/, truth/) of ``block``'s survey, rendered if not there yet."""
+    root = work / f"survey{block}"
     if not (root / "truth" / "survey.json").exists():
-        lines, per_line = BLOCKS[size]
-        spec = SurveySpec(lines=lines, photos_per_line=per_line, image_width=PHOTO[0],
-                          image_height=PHOTO[1])
         start = time.perf_counter()
-        simulate(root, spec)
-        print(f"rendered {size} photos in {time.perf_counter() - start:.0f} s", flush=True)
+        simulate(root, BLOCKS[block])
+        print(f"rendered block {block} in {time.perf_counter() - start:.0f} s", flush=True)
     return root
 
 
@@ -65,17 +72,19 @@ def centre_rmse(cameras: Path, truth: Path) -> float:
     return float(np.sqrt(np.mean(np.sum(np.square(errors), axis=1))))
 
 
-def measure(root: Path, size: int, out: Path) -> dict:
+def measure(root: Path, block: str, out: Path) -> dict:
     cmd = [sys.executable, "-c", "from aeromap.cli import main; main()", "map", str(root / "images"),
            "-o", str(out), "--quiet"]
     run = run_process(cmd, out.with_suffix(".log"))
     if run["returncode"] != 0:
-        return {"size": size, "error": f"exit {run['returncode']}: see {out.with_suffix('.log')}"}
+        return {"block": block, "error": f"exit {run['returncode']}: see {out.with_suffix('.log')}"}
     report = json.loads((out / "report.json").read_text())
     stages = {name: round(s["seconds"], 1) for name, s in report["stages"].items()}
-    megapixels = PHOTO[0] * PHOTO[1] / 1e6
+    spec = BLOCKS[block]
+    size = spec.lines * spec.photos_per_line
+    megapixels = spec.image_width * spec.image_height / 1e6
     cores = os.cpu_count() or 1
-    return {"size": size, "seconds": run["seconds"], "seconds_per_photo": round(run["seconds"] / size, 3),
+    return {"block": block, "size": size, "seconds": run["seconds"], "seconds_per_photo": round(run["seconds"] / size, 3),
             "peak_mb": run["peak_mb"], "registered": report["stages"]["sfm"].get("registered"),
             "centre_rmse_m": round(centre_rmse(out / "cameras.json", root / "truth" / "poses.json"), 3),
             "photos_per_core_hour": round(size / (run["seconds"] / 3600) / cores, 1),
@@ -84,39 +93,40 @@ def measure(root: Path, size: int, out: Path) -> dict:
 
 
 def print_table(results: list[dict]) -> None:
-    print("\nphotos | s/photo | peak MB | registered | centre RMSE m | photos/h/core | 12-MP photos/h/core")
-    print("---:|---:|---:|---:|---:|---:|---:")
+    print("\nblock | photos | s/photo | peak MB | registered | centre RMSE m | photos/h/core | 12-MP photos/h/core")
+    print("---|---:|---:|---:|---:|---:|---:|---:")
+    done = [r for r in results if "error" not in r]
     for r in results:
         if "error" in r:
-            print(f"{r['size']} | {r['error']}")
+            print(f"{r['block']} | {r['error']}")
             continue
-        print(f"{r['size']} | {r['seconds_per_photo']:.2f} | {r['peak_mb']:.0f} | {r['registered']}/{r['size']} | "
-              f"{r['centre_rmse_m']:.3f} | {r['photos_per_core_hour']:.0f} | {r['photos_12mp_per_core_hour']:.0f}")
-    for r in results:
-        if "error" not in r:
-            print(f"{r['size']}: stages {r['stages_s']}, sfm steps {r['sfm_steps_s']}")
-    base = next((r for r in results if r["size"] == min(BLOCKS) and "error" not in r), None)
-    for r in results:
-        if base and r is not base and "error" not in r:
-            print(f"{r['size']} vs {base['size']}: time per photo ×{r['seconds_per_photo'] / base['seconds_per_photo']:.2f} "
+        print(f"{r['block']} | {r['size']} | {r['seconds_per_photo']:.2f} | {r['peak_mb']:.0f} | "
+              f"{r['registered']}/{r['size']} | {r['centre_rmse_m']:.3f} | {r['photos_per_core_hour']:.0f} | "
+              f"{r['photos_12mp_per_core_hour']:.0f}")
+    for r in done:
+        print(f"{r['block']}: stages {r['stages_s']}, sfm steps {r['sfm_steps_s']}")
+    base = next((r for r in done if r["block"] == BASE), None)
+    for r in done:
+        if base and r is not base and r["block"] != "12mp":
+            print(f"{r['block']} vs {BASE}: time per photo ×{r['seconds_per_photo'] / base['seconds_per_photo']:.2f} "
                   f"(bar 1.5), peak memory ×{r['peak_mb'] / base['peak_mb']:.2f} (bar 1.5)")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=sorted(BLOCKS), choices=sorted(BLOCKS))
+    parser.add_argument("--blocks", nargs="+", default=list(BLOCKS), choices=list(BLOCKS))
     parser.add_argument("--work", type=Path, default=Path("/tmp/aeromap-scale"))
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--max-load", type=float, default=0.5, help="wait for a 1-minute load at most this")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     results = []
-    for size in args.sizes:
-        root = survey(args.work, size)
+    for block in args.blocks:
+        root = survey(args.work, block)
         quiet = wait_for_quiet(args.max_load, 300)
-        out = args.work / f"map{size}"
+        out = args.work / f"map{block}"
         shutil.rmtree(out, ignore_errors=True)
-        results.append({**measure(root, size, out), "quiet": quiet})
+        results.append({**measure(root, block, out), "quiet": quiet})
         print(json.dumps(results[-1]), flush=True)
     print_table(results)
     if args.json:
