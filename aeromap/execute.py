@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import ctypes
 import enum
 import itertools
 import multiprocessing
@@ -102,6 +103,11 @@ class Executor(abc.ABC):
         """Drop tasks whose results will not be asked for."""
         for future in futures:
             future.cancel()
+
+    def rest(self) -> None:
+        """Let the workers' memory go while this process works alone for a long while (the
+        SfM's mapping): a local pool's processes stop, and the next task starts new ones; Dask's
+        workers stay (they may be other machines', and hold the cluster's state)."""
 
     def map(self, fn: Callable[[T], R], items: Iterable[T], *,
             progress: Callable[[int, int], None] | None = None,
@@ -222,10 +228,14 @@ class ProcessExecutor(Executor):
         self._workers = cores if workers is None else workers
         if self._workers < 1:
             raise InputError(f"workers must be at least 1, not {workers}")
-        context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload(list(preload))
-        self._pool = ProcessPoolExecutor(self._workers, mp_context=context, initializer=_share_threads,
-                                         initargs=(max(1, cores // self._workers),))
+        self._context = multiprocessing.get_context("forkserver")
+        self._context.set_forkserver_preload(list(preload))
+        self._threads = max(1, cores // self._workers)
+        self._pool = self._new_pool()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(self._workers, mp_context=self._context, initializer=_share_threads,
+                                   initargs=(self._threads,))
 
     @property
     def workers(self) -> int:
@@ -236,6 +246,10 @@ class ProcessExecutor(Executor):
 
     def _submit(self, fn, item):
         return self._pool.submit(fn, item)
+
+    def rest(self) -> None:
+        self._pool.shutdown(wait=True)
+        self._pool = self._new_pool()
 
     def close(self, abandon: bool = False) -> None:
         if not abandon:
@@ -252,6 +266,16 @@ class ProcessExecutor(Executor):
             if process.is_alive():
                 process.kill()
                 process.join()
+
+
+def trim_heap() -> None:
+    """Give this process's freed C heap back to the system (glibc's ``malloc_trim``; elsewhere
+    nothing). COLMAP frees a large block's reconstruction, but its pages stay with the process
+    (2.4 GB after 2,000 photos) while the mosaic's workers need memory."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 @contextlib.contextmanager

@@ -517,9 +517,10 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, g
     steps = StepTimes()
     with steps("gains"):
         scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g, executor)
-    job = _Job(scene, grid, terrain, reduction_for(grid.res, gsd), cache_mb / executor.workers,
-               window_pad(config.edge_clip, config.levels), config)
+    reduction, pad = reduction_for(grid.res, gsd), window_pad(config.edge_clip, config.levels)
     windows = list(grid.windows(config.block))
+    job = _Job(scene, grid, terrain, reduction, cache_budget(scene, grid, windows, pad, reduction,
+                                                             cache_mb / executor.workers), pad, config)
     tasks = [(job, window) for window in windows]
     results = executor.map(_blend_task, tasks, progress=progress)
     failed: dict[str, str] = {}
@@ -535,6 +536,7 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, g
 
     filled = write_windows(path, grid, windows, mosaics(), steps)
     report = {**mosaic_report(grid, len(windows), filled, job.reduction, failed, unseen), "pad_px": job.pad,
+              "cache_mb_per_worker": round(job.cache_mb),
               "gains": {f.name: [round(float(g), 4) for g in gains] for f, gains in zip(scene.frames, scene.gains)},
               "steps_s": steps.report()}
     if blind is not None:
@@ -596,6 +598,28 @@ class _Job:
     cache_mb: float
     pad: int
     config: BlendConfig
+
+
+def cache_budget(scene: _Scene, grid: Grid, windows: list[Window], pad: int, reduction: int, most_mb: float) -> float:
+    """Each worker's photo cache (MB): twice the decoded photos that the busiest window, padded
+    by ``pad`` pixels, needs, and at most ``most_mb``.
+
+    Consecutive windows share most of their photos, so the cache keeps those for the next
+    window; a budget beyond that would only fill with photos of windows long done, and make the
+    memory grow with the survey's size (up to ``most_mb``) rather than with its overlap.
+    """
+    if not windows or not scene.frames:
+        return most_mb
+    boxes = np.array(scene.boxes, float)                                  # (n, 4): w, s, e, n
+    photo_mb = np.array([f.camera.width * f.camera.height * 3 for f in scene.frames]) / reduction ** 2 / 1e6
+    offsets = np.array([(w.col_off, w.row_off, w.width, w.height) for w in windows], float)
+    west = grid.left + (offsets[:, 0] - pad) * grid.res                   # (windows,) padded windows' bounds
+    north = grid.top - (offsets[:, 1] - pad) * grid.res
+    east = west + (offsets[:, 2] + 2 * pad) * grid.res
+    south = north - (offsets[:, 3] + 2 * pad) * grid.res
+    sees = ((boxes[None, :, 0] < east[:, None]) & (boxes[None, :, 2] > west[:, None])
+            & (boxes[None, :, 1] < north[:, None]) & (boxes[None, :, 3] > south[:, None]))   # (windows, n)
+    return float(min(most_mb, 2 * (sees @ photo_mb).max()))
 
 
 #: Each worker process's decoded photos, by (reduction, budget), kept from one window to the next.

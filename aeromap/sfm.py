@@ -322,6 +322,8 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
         gps = db.pose_priors()
     finally:
         db.close()
+    if executor is not None:
+        executor.rest()                               # the mapping runs here, on its own
     with steps("mapping"):
         rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"), config, use_priors=bool(tagged))
     by_name = {f.name: f for f in frames}

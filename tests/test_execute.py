@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import ctypes
 import os
 import re
 import socket
+import sys
 import time
 
 import numpy as np
 import pytest
 
 from aeromap.errors import InputError
-from aeromap.execute import DaskExecutor, ProcessExecutor, Scheduler, SerialExecutor, make_executor
+from aeromap.execute import DaskExecutor, ProcessExecutor, Scheduler, SerialExecutor, make_executor, trim_heap
 
 # ------------------------------------------------------------------ task functions (top level: they pickle)
 
@@ -134,6 +136,43 @@ def test_the_window_defaults_to_twice_the_workers(executor):
         assert result == k - 1
         assert items.taken - k == min(2 * executor.workers, 12 - k)
     assert list(executor.map(identity, [])) == []
+
+
+def test_a_resting_pool_lets_its_processes_go_and_starts_new_ones():
+    """While the mapping runs alone, the pool's processes (and their memory) are gone; the next
+    tasks run in new ones, with the same results."""
+    with ProcessExecutor(2) as executor:
+        before = list(executor.map(reduce_item, range(6)))
+        processes = list(executor._pool._processes.values())
+        executor.rest()
+        assert processes and not any(p.is_alive() for p in processes)
+        after = list(executor.map(reduce_item, range(6)))
+    assert {pid for _, pid, _ in after}.isdisjoint({pid for _, pid, _ in before})
+    assert all(a[2].tobytes() == b[2].tobytes() for a, b in zip(after, before))
+
+
+def resident_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim is Linux's")
+def test_trimming_the_heap_gives_freed_memory_back():
+    """Small blocks freed behind one still held stay with the process, as COLMAP's do, until
+    the heap is trimmed."""
+    libc = ctypes.CDLL("libc.so.6")
+    libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
+    start = resident_mb()
+    blocks = [libc.malloc(4000) for _ in range(100_000)]
+    for address in blocks:
+        ctypes.memset(address, 1, 4000)
+    for address in blocks[:-1]:
+        libc.free(address)
+    freed = resident_mb()
+    trim_heap()
+    trimmed = resident_mb()
+    libc.free(blocks[-1])
+    assert freed - start > 300 and trimmed - start < 100      # 400 MB written, then freed
 
 
 def test_equal_items_run_once_each(executor):

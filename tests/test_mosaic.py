@@ -1,14 +1,18 @@
 """Seamlines, gain compensation and multiband blending of mosaic windows (aeromap.mosaic)."""
 
+from types import SimpleNamespace
+
 import cv2
 import numpy as np
 import pytest
+from rasterio.windows import Window
 
 from aeromap.mosaic import (
     _gain_window,
     _Scene,
     blend_box,
     blend_window,
+    cache_budget,
     edge_distance,
     label_pad,
     levels_for,
@@ -19,6 +23,7 @@ from aeromap.mosaic import (
     solve_gains,
     window_pad,
 )
+from aeromap.rasters import Grid
 
 
 def smooth_image(rows, cols, seed=0, lo=40.0, hi=200.0, texture=0.0):
@@ -235,6 +240,34 @@ def test_gain_windows_span_about_a_footprint_whatever_the_survey_size():
     assert _gain_window(scene, 0.5) == 120
     assert _gain_window(scene, 0.05) == 512 and _gain_window(scene, 5.0) == 64     # clipped
     assert _gain_window(_Scene([], [], np.ones((0, 3))), 0.5) == 512
+
+
+def block_scene(lines: int, per_line: int) -> _Scene:
+    """Footprints (80 × 60 m) of a survey block, lines 32 m apart, photos 15 m apart; 1200 × 900 px."""
+    boxes = [(32.0 * i, 15.0 * j, 32.0 * i + 80.0, 15.0 * j + 60.0) for i in range(lines) for j in range(per_line)]
+    frames = [SimpleNamespace(camera=SimpleNamespace(width=1200, height=900))] * len(boxes)
+    return _Scene(frames, boxes, np.ones((len(boxes), 3)))
+
+
+def test_photo_cache_follows_the_overlap_not_the_survey_size():
+    """Each worker's cache holds twice the photos of the busiest padded window: once the block is
+    longer and wider than a window's reach, four times the photos need no more, and the budget
+    given is the most it takes."""
+    budgets = {}
+    for lines, per_line in ((10, 10), (20, 25), (40, 50)):
+        scene = block_scene(lines, per_line)
+        west, south, east, north = np.array(scene.boxes).T
+        grid = Grid(None, west.min(), north.max(), 0.2, (int((north.max() - south.min()) / 0.2),
+                                                          int((east.max() - west.min()) / 0.2)))
+        windows = list(grid.windows(512))
+        budgets[lines] = cache_budget(scene, grid, windows, 40, 1, 1e6)
+        assert cache_budget(scene, grid, windows, 40, 2, 1e6) == pytest.approx(budgets[lines] / 4)  # decoded at 1/2
+        assert cache_budget(scene, grid, windows, 40, 1, 100.0) == 100.0
+        if lines == 10:                       # the busiest padded window's photos, counted one by one
+            busiest = max(sum(grid.window_grid(Window(w.col_off - 40, w.row_off - 40, w.width + 80, w.height + 80))
+                              .slices(box) is not None for box in scene.boxes) for w in windows)
+            assert budgets[lines] == pytest.approx(2 * busiest * 1200 * 900 * 3 / 1e6)
+    assert budgets[20] == budgets[40] < 1000          # 84 photos of 3.24 MB, twice; the 2,000 are 6.5 GB
 
 
 # --- blend_window -------------------------------------------------------------------------------
