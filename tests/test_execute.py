@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import ctypes
 import os
 import re
 import socket
+import subprocess
 import sys
 import time
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from aeromap.errors import InputError
-from aeromap.execute import DaskExecutor, ProcessExecutor, Scheduler, SerialExecutor, make_executor, trim_heap
+from aeromap.execute import DaskExecutor, ProcessExecutor, Scheduler, SerialExecutor, make_executor
 
 # ------------------------------------------------------------------ task functions (top level: they pickle)
 
@@ -151,28 +151,36 @@ def test_a_resting_pool_lets_its_processes_go_and_starts_new_ones():
     assert all(a[2].tobytes() == b[2].tobytes() for a, b in zip(after, before))
 
 
-def resident_mb() -> float:
+#: In a process of its own (a test process's heap has free blocks of earlier tests to reuse):
+#: 400 MB of small blocks written and freed behind one still held, and the resident MB at the
+#: start, once they are freed and once the heap is trimmed.
+HEAP_SCRIPT = """
+import ctypes, os
+from aeromap.execute import trim_heap
+def resident():
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
+start = resident()
+blocks = [libc.malloc(4000) for _ in range(100_000)]
+for address in blocks:
+    ctypes.memset(address, 1, 4000)
+for address in blocks[:-1]:
+    libc.free(address)
+freed = resident()
+trim_heap()
+print(start, freed, resident())
+"""
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim is Linux's")
 def test_trimming_the_heap_gives_freed_memory_back():
     """Small blocks freed behind one still held stay with the process, as COLMAP's do, until
     the heap is trimmed."""
-    libc = ctypes.CDLL("libc.so.6")
-    libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
-    start = resident_mb()
-    blocks = [libc.malloc(4000) for _ in range(100_000)]
-    for address in blocks:
-        ctypes.memset(address, 1, 4000)
-    for address in blocks[:-1]:
-        libc.free(address)
-    freed = resident_mb()
-    trim_heap()
-    trimmed = resident_mb()
-    libc.free(blocks[-1])
-    assert freed - start > 300 and trimmed - start < 100      # 400 MB written, then freed
+    run = subprocess.run([sys.executable, "-c", HEAP_SCRIPT], capture_output=True, text=True, check=True)
+    start, freed, trimmed = map(float, run.stdout.split())
+    assert freed - start > 300 and trimmed - start < 100
 
 
 def test_equal_items_run_once_each(executor):
