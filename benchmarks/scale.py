@@ -50,7 +50,7 @@ BLOCKS = {
     "12mp": SurveySpec(lines=8, photos_per_line=8, image_width=4000, image_height=3000, altitude=100.0,
                        texture_res=0.03),
 }
-#: The block the others' time and memory per photo are compared with.
+#: The block the others of its photo size are compared with (time and memory per photo).
 BASE = "100"
 
 
@@ -107,7 +107,9 @@ def print_table(results: list[dict]) -> None:
         print(f"{r['block']}: stages {r['stages_s']}, sfm steps {r['sfm_steps_s']}")
     base = next((r for r in done if r["block"] == BASE), None)
     for r in done:
-        if base and r is not base and r["block"] != "12mp":
+        same_photos = (BLOCKS[r["block"]].image_width, BLOCKS[r["block"]].image_height) == (
+            BLOCKS[BASE].image_width, BLOCKS[BASE].image_height)
+        if base and r is not base and same_photos:
             print(f"{r['block']} vs {BASE}: time per photo ×{r['seconds_per_photo'] / base['seconds_per_photo']:.2f} "
                   f"(bar 1.5), peak memory ×{r['peak_mb'] / base['peak_mb']:.2f} (bar 1.5)")
 
