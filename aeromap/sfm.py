@@ -4,9 +4,10 @@ Features are OpenCV SIFT found at a reduced size (their positions are stored in 
 pixels); pairs are the photos' GPS neighbours whose predicted footprints overlap; pycolmap matches
 them (ratio test, cross check, RANSAC verification; in batches on the executor's workers) and
 runs its incremental mapper with the GPS positions as priors (on a large block, in overlapping
-partitions that are merged). A final pose-prior bundle adjustment refines the lens distortion of
-each camera model, drops outlying observations and reports reprojection RMS and GPS residuals
-(on a large block, on a skeleton of the longest tracks and then window by window: aeromap.windows).
+partitions on the workers, merged: :mod:`aeromap.mapping`). A final pose-prior bundle
+adjustment refines the lens distortion of each camera model, drops outlying observations and
+reports reprojection RMS and GPS residuals (on a large block, on a skeleton of the longest
+tracks and then window by window: :mod:`aeromap.windows`).
 Features and pair batches run on the executor; every stage's work is kept in the COLMAP
 database as it arrives, so a stopped run goes on from there.
 
@@ -20,12 +21,10 @@ tags' value unless ``refine_focal`` is asked for. The orthophoto does not depend
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import shutil
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -40,6 +39,7 @@ from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor, sized
 from aeromap.frame import Frame, footprint
 from aeromap.georef import Control, adjustment_options, every_photo, georeference, level_block
+from aeromap.mapping import RANDOM_SEED, colmap_log_level, map_block
 from aeromap.steps import StepTimes
 
 log = logging.getLogger(__name__)
@@ -47,9 +47,6 @@ log = logging.getLogger(__name__)
 
 def _ignore(done: int, total: int) -> None:
     """A progress callback that shows nothing."""
-
-#: Seed of COLMAP's RANSAC and mapper, so that a run and its resumed twin agree.
-RANDOM_SEED = 1
 
 #: COLMAP's pixel-centre convention minus OpenCV's (pixels).
 COLMAP_SHIFT = 0.5
@@ -323,9 +320,11 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
     finally:
         db.close()
     if executor is not None:
-        executor.rest()                               # the mapping runs here, on its own
+        executor.rest()                               # the matching's workers let go
     with steps("mapping"):
-        rec = _map(workdir, frames[0].path.parent, len(frames), tick("mapping"), config, use_priors=bool(tagged))
+        rec = map_block(workdir, frames[0].path.parent, len(frames), tick("mapping"), use_priors=bool(tagged),
+                        partition_above=config.partition_above, partition_photos=config.partition_photos,
+                        executor=executor)
     by_name = {f.name: f for f in frames}
     with steps("adjustment"):
         if control is not None:
@@ -438,17 +437,6 @@ def _match(db: Database, frames: list[Frame], ids: dict[str, int], pairs: list[t
     return db.verified_pairs()
 
 
-@contextlib.contextmanager
-def _colmap_log_level(level: int) -> Iterator[None]:
-    """COLMAP's log level set for a while (its per-batch chatter is not the user's)."""
-    before = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = level
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = before
-
-
 def _image_data(db: Database, image_id: int) -> tuple[str, pycolmap.Camera, np.ndarray, np.ndarray]:
     image = db.db.read_image(image_id)
     return (image.name, db.db.read_camera(image.camera_id), db.db.read_keypoints(image_id),
@@ -460,7 +448,7 @@ def match_batch(task: MatchTask) -> list[tuple[int, int, np.ndarray, pycolmap.Tw
     the task's pairs, in a database of their own in a temporary folder (a top-level function, so
     that it runs in worker processes): ``(id1, id2, matches (M, 2), two-view geometry)`` per pair."""
     quiet = max(pycolmap.logging.minloglevel, pycolmap.logging.Level.WARNING.value)
-    with tempfile.TemporaryDirectory(prefix="aeromap-match-") as tmp, _colmap_log_level(quiet):
+    with tempfile.TemporaryDirectory(prefix="aeromap-match-") as tmp, colmap_log_level(quiet):
         path = Path(tmp) / "batch.db"
         db = pycolmap.Database.open(str(path))
         for image_id, (name, camera, keypoints, descriptors) in task.images.items():
@@ -486,60 +474,6 @@ def match_batch(task: MatchTask) -> list[tuple[int, int, np.ndarray, pycolmap.Tw
                     for a, b in task.pairs]
         finally:
             db.close()
-
-
-def _map(workdir: Path, image_dir: Path, photos: int, progress: Progress, config: SfmConfig,
-         use_priors: bool = True) -> pycolmap.Reconstruction:
-    """COLMAP's incremental mapper with the GPS priors (``use_priors``), intrinsics held (once;
-    kept in ``sparse/``); ``progress`` counts the photos registered. A block of more than
-    ``config.partition_above`` photos is mapped in overlapping partitions of about
-    ``config.partition_photos``, two at a time, and merged (COLMAP's hierarchical mapper): the
-    incremental mapper's time grows faster than the photo count, the partitions' does not."""
-    model = workdir / "sparse" / "model"
-    if not (model / "images.bin").exists():
-        shutil.rmtree(workdir / "sparse", ignore_errors=True)
-        options = _incremental_options(use_priors)
-        pycolmap.set_random_seed(RANDOM_SEED)         # COLMAP's PRNG lives on from an earlier run
-        database, sparse = str(workdir / "database.db"), str(workdir / "sparse")
-        if photos > config.partition_above:
-            hierarchical = pycolmap.HierarchicalPipelineOptions()
-            hierarchical.incremental_options = options
-            hierarchical.num_workers = PARTITIONS_AT_ONCE
-            hierarchical.clustering_options.leaf_max_num_images = config.partition_photos
-            hierarchical.clustering_options.image_overlap = max(1, config.partition_photos // 5)
-            progress(0, photos)
-            models = pycolmap.hierarchical_mapping(database, str(image_dir), sparse, hierarchical)
-        else:
-            registered = iter(range(3, photos + 1))   # the first callback follows the initial pair
-            models = pycolmap.incremental_mapping(
-                database, str(image_dir), sparse, options,
-                next_image_callback=lambda: progress(min(next(registered, photos), photos), photos))
-        if not models:
-            raise ReconstructionError("the photos could not be tied together: no two photos share "
-                                      "enough features (too little overlap or texture)")
-        best = max(models.values(), key=lambda r: r.num_reg_images())
-        model.mkdir(parents=True)
-        best.write(str(model))
-    progress(photos, photos)
-    return pycolmap.Reconstruction(str(model))
-
-
-#: Partitions of a large block mapped at the same time (each on one thread).
-PARTITIONS_AT_ONCE = 2
-
-
-def _incremental_options(use_priors: bool) -> pycolmap.IncrementalPipelineOptions:
-    options = pycolmap.IncrementalPipelineOptions()
-    options.use_prior_position = use_priors
-    options.use_robust_loss_on_prior_position = True
-    options.ba_refine_focal_length = False
-    options.ba_refine_extra_params = False
-    options.extract_colors = False
-    options.num_threads = 1                           # threads draw from their own PRNGs: not reproducible
-    options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = RANDOM_SEED
-    options.ba_global_frames_ratio = options.ba_global_points_ratio = 1.4   # fewer global
-    options.ba_global_max_refinements, options.ba_local_max_refinements = 2, 1  # adjustments
-    return options
 
 
 #: Tracks per photo in the skeleton of a large block's adjustment (:mod:`aeromap.windows`).
