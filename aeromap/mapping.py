@@ -97,6 +97,7 @@ def map_block(workdir: Path, image_dir: Path, photos: int, progress: Progress, *
                                       "enough features (too little overlap or texture)")
         model.mkdir(parents=True)
         best.write(str(model))
+        shutil.rmtree(workdir / "sparse" / "parts", ignore_errors=True)   # merged: not needed again
     progress(photos, photos)
     return pycolmap.Reconstruction(str(model))
 

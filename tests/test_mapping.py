@@ -145,3 +145,4 @@ def test_a_mapped_block_is_the_merge_of_its_partitions(tmp_path, most):
         true = truth.find_image_with_name(rec.image(i).name)
         assert np.linalg.norm(rec.image(i).projection_center() - true.projection_center()) < 1e-3
     assert (workdir / "sparse" / "model" / "images.bin").exists()
+    assert not (workdir / "sparse" / "parts").exists(), "the partitions are dropped once merged"
