@@ -39,7 +39,7 @@ from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor, sized
 from aeromap.frame import Frame, footprint
 from aeromap.georef import Control, adjustment_options, every_photo, georeference, level_block
-from aeromap.mapping import RANDOM_SEED, colmap_log_level, map_block
+from aeromap.mapping import RANDOM_SEED, colmap_quiet, map_block
 from aeromap.steps import StepTimes
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ class SfmConfig:
     refine_focal: bool = False      # self-calibrate the focal length too (needs relief or obliques)
     flight_height: float | None = None   # photos without GPS or control: their height above the ground, m
     partition_above: int = 150      # more photos than this are mapped in partitions, merged
-    partition_photos: int = 50      # photos per partition
+    partition_photos: int = 50      # at most this many photos per partition (and a ring of neighbours)
 
 
 @dataclass(frozen=True)
@@ -447,8 +447,7 @@ def match_batch(task: MatchTask) -> list[tuple[int, int, np.ndarray, pycolmap.Tw
     """COLMAP's matching (ratio test, cross check) and geometric verification (RANSAC, seeded) of
     the task's pairs, in a database of their own in a temporary folder (a top-level function, so
     that it runs in worker processes): ``(id1, id2, matches (M, 2), two-view geometry)`` per pair."""
-    quiet = max(pycolmap.logging.minloglevel, pycolmap.logging.Level.WARNING.value)
-    with tempfile.TemporaryDirectory(prefix="aeromap-match-") as tmp, colmap_log_level(quiet):
+    with tempfile.TemporaryDirectory(prefix="aeromap-match-") as tmp, colmap_quiet():
         path = Path(tmp) / "batch.db"
         db = pycolmap.Database.open(str(path))
         for image_id, (name, camera, keypoints, descriptors) in task.images.items():
