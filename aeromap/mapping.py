@@ -17,7 +17,7 @@ two workers, the merged block takes 1.5 GB in the main process, and it is 0.78 m
 (camera centres after a rigid fit to the truth; 0.047 m after the final adjustment).
 
 Photos without GPS have nothing to cut a block by: such a block still goes to the hierarchical
-mapper.
+mapper, and so does a block on ground control (see :func:`map_block`).
 
 Frames: the database's local Cartesian frame (the site CRS minus the block's origin, metres), the
 frame of the pose priors."""
@@ -78,14 +78,17 @@ def incremental_options(use_priors: bool) -> pycolmap.IncrementalPipelineOptions
 
 
 def map_block(workdir: Path, image_dir: Path, photos: int, progress: Progress, *, partition_above: int,
-              partition_photos: int, use_priors: bool = True, executor=None) -> pycolmap.Reconstruction:
+              partition_photos: int, use_priors: bool = True, by_gps: bool = True,
+              executor=None) -> pycolmap.Reconstruction:
     """The block of ``workdir/database.db`` mapped (once; kept in ``workdir/sparse/model``);
-    ``progress`` counts the photos mapped. See the module's note for which mapper."""
+    ``progress`` counts the photos mapped. See the module's note for which mapper; ``by_gps``
+    false keeps a large block off the partitions (a block on ground control: its check points
+    were 0.57 m off at 200 photos in partitions, against their 0.15 m bar)."""
     model = workdir / "sparse" / "model"
     if not (model / "images.bin").exists():
         database = workdir / "database.db"
         names, centres = _prior_centres(database)
-        if photos > partition_above and use_priors and len(centres) == photos:
+        if photos > partition_above and use_priors and by_gps and len(centres) == photos:
             best = _map_partitions(database, image_dir, workdir / "sparse" / "parts", names, centres,
                                    partition_photos, executor or SerialExecutor(), progress)
         else:

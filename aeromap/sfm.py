@@ -324,7 +324,7 @@ def reconstruct(frames: list[Frame], priors: dict[str, Prior], workdir: Path, co
     with steps("mapping"):
         rec = map_block(workdir, frames[0].path.parent, len(frames), tick("mapping"), use_priors=bool(tagged),
                         partition_above=config.partition_above, partition_photos=config.partition_photos,
-                        executor=executor)
+                        by_gps=control is None, executor=executor)
     by_name = {f.name: f for f in frames}
     with steps("adjustment"):
         if control is not None:
