@@ -39,7 +39,7 @@ from aeromap.errors import InputError, ReconstructionError
 from aeromap.execute import SerialExecutor, sized
 from aeromap.frame import Frame, footprint
 from aeromap.georef import Control, adjustment_options, every_photo, georeference, level_block
-from aeromap.mapping import RANDOM_SEED, colmap_quiet, map_block
+from aeromap.mapping import RANDOM_SEED, Progress, colmap_quiet, map_block
 from aeromap.steps import StepTimes
 
 log = logging.getLogger(__name__)
@@ -51,7 +51,6 @@ def _ignore(done: int, total: int) -> None:
 #: COLMAP's pixel-centre convention minus OpenCV's (pixels).
 COLMAP_SHIFT = 0.5
 
-Progress = Callable[[int, int], None]
 
 
 @dataclass(frozen=True, kw_only=True)
