@@ -43,7 +43,7 @@ from rasterio import features
 from rasterio.windows import Window
 from skimage import measure
 
-from aeromap.execute import SerialExecutor
+from aeromap.execute import SerialExecutor, trim_heap
 from aeromap.files import atomic_path
 from aeromap.frame import Frame, PhotoCache, decode_photo, project_grid, reduction_for, seen_frames
 from aeromap.geodesy import geometry_to_lonlat
@@ -517,6 +517,7 @@ def blended_mosaic(frames: list[Frame], grid: Grid, terrain: Terrain, path, *, g
     steps = StepTimes()
     with steps("gains"):
         scene.gains = photo_gains(scene, grid, terrain, gsd, config.sigma_g, executor)
+        trim_heap()                          # the gains' decoded photos: the windows' workers need it
     reduction, pad = reduction_for(grid.res, gsd), window_pad(config.edge_clip, config.levels)
     windows = list(grid.windows(config.block))
     job = _Job(scene, grid, terrain, reduction, cache_budget(scene, grid, windows, pad, reduction,

@@ -27,7 +27,7 @@ from aeromap.camera import Pose, load_cameras, save_cameras
 from aeromap.control import GCP_SIGMA_H, GCP_SIGMA_V, control_lonlat, read_gcp_list, to_site, with_geo_positions
 from aeromap.dsm import DsmConfig, dsm_from_photos
 from aeromap.errors import AeromapError, InputError, Interrupted, OutputError, ReconstructionError
-from aeromap.execute import Executor, SerialExecutor, make_executor, trim_heap
+from aeromap.execute import Executor, SerialExecutor, make_executor
 from aeromap.files import atomic_path, disk_full
 from aeromap.frame import Frame, footprint, median_gsd, seen_frames
 from aeromap.geodesy import LOCAL_CRS, crs_name, site_crs
@@ -362,7 +362,6 @@ def _adjust(project: Project, inputs: dict, frames: list[Frame], priors: dict[st
         try:
             rec = reconstruct(frames, priors, project.sfm_dir, config.sfm, executor, ground=takeoff,
                               progress=progress, control=control)
-            trim_heap()                           # COLMAP's memory, freed, is not the system's yet
         except ReconstructionError as exc:
             if len(priors) < len(frames):
                 raise InputError(f"{exc}; photos without GPS cannot be placed by their tags") from exc

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import psutil
 
+from aeromap.execute import trim_heap
 from aeromap.files import atomic_path, make_folder, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
@@ -118,7 +119,10 @@ class Project:
     @contextmanager
     def stage(self, name: str, inputs: dict | None = None) -> Iterator[dict]:
         """Time a stage and sample its peak memory; the yielded dict collects its counts.
-        ``inputs`` (what :meth:`finished` compares on resume) are recorded with them."""
+        ``inputs`` (what :meth:`finished` compares on resume) are recorded with them. The heap
+        the stage freed goes back to the system when it ends (:func:`~aeromap.execute.trim_heap`):
+        the DTM fitted to 1.3 M points left 0.4 GB with the process, and the next stage's
+        workers need it."""
         info: dict = {} if inputs is None else {"inputs": json.loads(_canonical(inputs))}
         sampler = _PeakSampler()
         sampler.start()
@@ -131,6 +135,7 @@ class Project:
         finally:
             info["seconds"] = round(time.perf_counter() - start, 3)
             info["peak_mb"] = round(sampler.stop(), 1)
+            trim_heap()
             self.stages[name] = info
             log.info("stage %s: %.1f s, peak %.0f MB", name, info["seconds"], info["peak_mb"])
         self.write_json(self.stage_dir / f"{name}.json", info)

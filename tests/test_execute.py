@@ -152,33 +152,39 @@ def test_a_resting_pool_lets_its_processes_go_and_starts_new_ones():
 
 
 #: In a process of its own (a test process's heap has free blocks of earlier tests to reuse):
-#: 400 MB of small blocks written and freed behind one still held, and the resident MB at the
-#: start, once they are freed and once the heap is trimmed.
+#: 400 MB of small blocks written and freed behind one still held (``litter``), then ``{release}``;
+#: prints the resident MB at the start, once they are freed and after ``{release}``.
 HEAP_SCRIPT = """
-import ctypes, os
+import ctypes, os, sys
 from aeromap.execute import trim_heap
+from aeromap.project import Project
 def resident():
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype, libc.malloc.argtypes, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_size_t], [ctypes.c_void_p]
+def litter():
+    blocks = [libc.malloc(4000) for _ in range(100_000)]
+    for address in blocks:
+        ctypes.memset(address, 1, 4000)
+    for address in blocks[:-1]:
+        libc.free(address)
+    return resident()
 start = resident()
-blocks = [libc.malloc(4000) for _ in range(100_000)]
-for address in blocks:
-    ctypes.memset(address, 1, 4000)
-for address in blocks[:-1]:
-    libc.free(address)
-freed = resident()
-trim_heap()
+{release}
 print(start, freed, resident())
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim is Linux's")
-def test_trimming_the_heap_gives_freed_memory_back():
-    """Small blocks freed behind one still held stay with the process, as COLMAP's do, until
-    the heap is trimmed."""
-    run = subprocess.run([sys.executable, "-c", HEAP_SCRIPT], capture_output=True, text=True, check=True)
+@pytest.mark.parametrize("release", ["freed = litter()\ntrim_heap()",
+                                     "with Project(sys.argv[1]).stage('litter'):\n    freed = litter()"],
+                         ids=["trim_heap", "end of a stage"])
+def test_trimming_the_heap_gives_freed_memory_back(release, tmp_path):
+    """Small blocks freed behind one still held stay with the process, as COLMAP's and the DTM
+    fit's do, until the heap is trimmed: by hand, or when a project's stage ends."""
+    run = subprocess.run([sys.executable, "-c", HEAP_SCRIPT.format(release=release), str(tmp_path / "project")],
+                         capture_output=True, text=True, check=True)
     start, freed, trimmed = map(float, run.stdout.split())
     assert freed - start > 300 and trimmed - start < 100
 
