@@ -52,7 +52,6 @@ def _ignore(done: int, total: int) -> None:
 COLMAP_SHIFT = 0.5
 
 
-
 @dataclass(frozen=True, kw_only=True)
 class SfmConfig:
     """Options of the tie-point and adjustment stages."""
